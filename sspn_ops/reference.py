@@ -1,0 +1,79 @@
+"""The pure-PyTorch reference of ``dilated_propagate``: the ground truth of every backend.
+
+Plain differentiable PyTorch on any device and float dtype, written for clarity rather than
+speed: neighbours come from ``F.unfold`` (zero padding) or a replicate pad followed by unfold,
+exactly the way peer SPN codebases gather them.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .contract import check_propagate_args
+
+
+def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tensor:
+    """(B,C,H,W) -> (B,C,k*k-1,H,W): the value each pixel sees at each neighbour offset.
+
+    Offsets are ((u - k//2)·d, (v - k//2)·d) in row-major (u, v) order with the centre removed.
+    Outside the image the value is 0 (``zeros``) or the nearest border pixel (``replicate``).
+    """
+    B, C, H, W = t.shape
+    k, pad = kernel_size, dilation * (kernel_size // 2)
+    if padding == "zeros":
+        cols = F.unfold(t, k, dilation=dilation, padding=pad)
+    else:
+        cols = F.unfold(F.pad(t, (pad, pad, pad, pad), mode="replicate"), k, dilation=dilation)
+    cols = cols.view(B, C, k * k, H, W)
+    c = k * k // 2
+    return torch.cat([cols[:, :, :c], cols[:, :, c + 1 :]], dim=2)
+
+
+def dilated_propagate(
+    x: Tensor,
+    affinity: Tensor,
+    *,
+    kernel_size: int = 3,
+    dilation: int = 1,
+    iterations: int = 1,
+    confidence: Optional[Tensor] = None,
+    sparse: Optional[Tensor] = None,
+    sparse_weight: Optional[Tensor] = None,
+    center: str = "current",
+    padding: str = "zeros",
+    inject: str = "after",
+) -> Tensor:
+    """Reference dilated propagation; same contract as :func:`sspn_ops.dilated_propagate`.
+
+    Shapes: x (B,C,H,W); affinity (B,k*k-1,H,W) or (B,k*k,H,W); confidence, sparse_weight
+    (B,1,H,W); sparse (B,C,H,W). Returns (B,C,H,W) in x's dtype.
+    """
+    check_propagate_args(
+        x, affinity, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
+        confidence=confidence, sparse=sparse, sparse_weight=sparse_weight,
+        center=center, padding=padding, inject=inject,
+    )
+    kk = kernel_size * kernel_size
+    c = kk // 2
+    derived = affinity.shape[1] == kk - 1
+    a = affinity if derived else torch.cat([affinity[:, :c], affinity[:, c + 1 :]], dim=1)
+    if confidence is not None:
+        a = a * neighbours(confidence, kernel_size, dilation, padding)[:, 0]
+    w_c = 1 - a.sum(1, keepdim=True) if derived else affinity[:, c : c + 1]
+
+    def blend(t: Tensor) -> Tensor:
+        return sparse_weight * sparse + (1 - sparse_weight) * t
+
+    state = x
+    if sparse is not None and inject == "before" and iterations > 0:
+        state = blend(x)
+    for t in range(iterations):
+        v = neighbours(state, kernel_size, dilation, padding)
+        y = state if center == "current" else x
+        state = w_c * y + (a.unsqueeze(1) * v).sum(2)
+        if sparse is not None and (inject == "after" or t + 1 < iterations):
+            state = blend(state)
+    return state if iterations > 0 else x.clone()
