@@ -7,7 +7,13 @@
 #include <condition_variable>
 #include <mutex>
 #include <thread>
+#include <cstdlib>
+#include <cstring>
 #include <vector>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 namespace sspn {
 namespace {
@@ -87,7 +93,21 @@ Pool* get_pool(int workers) {
   return g_pool;
 }
 
+bool use_openmp() {
+#ifdef _OPENMP
+  static const bool forced_pool = [] {
+    const char* v = std::getenv("SSPN_OPS_THREADING");
+    return v != nullptr && std::strcmp(v, "pool") == 0;
+  }();
+  return !forced_pool;
+#else
+  return false;
+#endif
+}
+
 }  // namespace
+
+const char* threading_backend() { return use_openmp() ? "openmp" : "pool"; }
 
 void parallel_for(int64_t n, int num_threads, const std::function<void(int64_t, int64_t)>& fn) {
   if (n <= 0) return;
@@ -96,13 +116,31 @@ void parallel_for(int64_t n, int num_threads, const std::function<void(int64_t, 
     fn(0, n);
     return;
   }
+  const int64_t step = (n + chunks - 1) / chunks;
+#ifdef _OPENMP
+  // Built with OpenMP, this library shares torch's runtime: torch's libgomp has the soname
+  // libgomp.so.1, so the loader binds our OpenMP calls to the copy torch already loaded. The
+  // same worker threads then serve torch and us, instead of two teams taking turns on the cores
+  // (measured in README, "Threads"). omp_in_parallel: a call from inside a parallel region
+  // (a user's own) runs serially rather than nesting.
+  if (use_openmp() && !omp_in_parallel()) {
+#pragma omp parallel num_threads(static_cast<int>(chunks))
+    {
+      // The runtime may grant fewer threads than asked; the chunks stay the same regardless.
+      for (int64_t c = omp_get_thread_num(); c < chunks; c += omp_get_num_threads()) {
+        const int64_t begin = c * step, end = std::min(n, begin + step);
+        if (begin < end) fn(begin, end);
+      }
+    }
+    return;
+  }
+#endif
   Pool* pool = get_pool(static_cast<int>(chunks) - 1);
   std::unique_lock<std::mutex> owner(pool->busy, std::try_to_lock);
   if (!owner.owns_lock()) {
     fn(0, n);
     return;
   }
-  const int64_t step = (n + chunks - 1) / chunks;
   pool->run(static_cast<int>(chunks), [&](int c) {
     const int64_t begin = c * step, end = std::min(n, begin + step);
     if (begin < end) fn(begin, end);

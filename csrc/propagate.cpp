@@ -14,9 +14,11 @@
 
 #include <algorithm>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #include "parallel_for.h"
+#include "workspace.h"
 
 namespace sspn {
 namespace {
@@ -30,10 +32,12 @@ struct Geometry {
   std::vector<int> dy, dx, channel;  // per neighbour
   bool zeros, current, confidence, sparse;
   int iterations;
+  int kernel_size, dilation;
 
   explicit Geometry(const PropagateConfig& cfg)
       : B(cfg.batch), C(cfg.channels), H(cfg.height), W(cfg.width), P(cfg.height * cfg.width),
-        K(cfg.affinity_channels), iterations(cfg.iterations) {
+        K(cfg.affinity_channels), iterations(cfg.iterations), kernel_size(cfg.kernel_size),
+        dilation(cfg.dilation) {
     const int k = cfg.kernel_size, d = cfg.dilation, kk = k * k, c = kk / 2;
     neighbours = kk - 1;
     derived_centre = (K == kk - 1);
@@ -77,107 +81,297 @@ inline void sources_of(int64_t j, int off, int64_t N, bool zeros, int64_t& lo, i
   hi = std::min<int64_t>(hi, N - 1);
 }
 
-template <typename T>
+// Per-thread scratch, one slot per use so that nested users do not share a buffer.
+enum Slot { kRings = 0, kRow = 1, kBackwardRow = 2, kGatherRows = 3 };
+template <typename T, int slot>
 std::vector<T>& scratch(size_t n) {
   thread_local std::vector<T> buf;
   if (buf.size() < n) buf.resize(n);
   return buf;
 }
 
-// Accumulates, for one output row (b, r): wsum += w_n over all neighbours and
-// acc[ch] += w_n * S(nb_n) per channel, and, when `wn_out` is given, stores each w_n row and
-// each neighbour value row (zero outside with zero padding) for the backward's own part.
-template <typename T>
-struct RowGather {
-  const Geometry& g;
-  const T* aff;   // batch b slice, (K,H,W)
-  const T* conf;  // batch b slice, (H,W) or null
-  const T* S;     // batch b slice, (C,H,W)
+// ---------------------------------------------------------------------------------------------
+// Wavefront groups. A pass over memory per iteration would read the affinity (K planes) once
+// per step; here each thread sweeps its band of rows once for m consecutive steps, step j
+// trailing step j-1 by the reach dd = d*(k//2) rows, so the affinity rows are still in L2 when
+// the later steps reach them and the intermediate states live in small ring buffers. A band's
+// edges recompute dd*(m-j) rows of its neighbours at step j (the halo) instead of waiting for
+// them: identical arithmetic, so results do not depend on the banding.
 
-  // visit(n, w_row, value_rows_or_null, lo, hi) is called per neighbour with the weights for
-  // the whole row in w_row[0..W) and the neighbour values for columns valid for reading.
-  template <typename Visit>
-  void run(int64_t r, T* wrow, T* vrow, Visit&& visit) const {
-    const int64_t W = g.W, H = g.H;
-    for (int n = 0; n < g.neighbours; ++n) {
-      const T* a = aff + g.channel[n] * g.P + r * W;
-      const int64_t rr = r + g.dy[n];
-      const bool row_inside = rr >= 0 && rr < H;
-      if (!row_inside && g.zeros) {
-        // The neighbour is outside: it contributes no value but keeps its weight, unless the
-        // confidence map (zero outside) removes it.
-        for (int64_t col = 0; col < W; ++col) wrow[col] = conf ? T(0) : a[col];
-        visit(n, wrow, static_cast<const T*>(nullptr));
-        continue;
-      }
-      const int64_t rs = clamp_index(rr, H);
-      const T* q = conf ? conf + rs * W : nullptr;
-      int64_t lo, hi;
-      inside_columns(W, g.dx[n], lo, hi);
-      const int dx = g.dx[n];
-      if (q) {
-        for (int64_t col = lo; col < hi; ++col) wrow[col] = a[col] * q[col + dx];
-      } else {
-        for (int64_t col = lo; col < hi; ++col) wrow[col] = a[col];
-      }
-      for (int64_t col = 0; col < lo; ++col)
-        wrow[col] = g.zeros ? (q ? T(0) : a[col]) : a[col] * (q ? q[clamp_index(col + dx, W)] : T(1));
-      for (int64_t col = hi; col < W; ++col)
-        wrow[col] = g.zeros ? (q ? T(0) : a[col]) : a[col] * (q ? q[clamp_index(col + dx, W)] : T(1));
-      // Neighbour values per channel, gathered into vrow (C rows of W).
-      for (int64_t ch = 0; ch < g.C; ++ch) {
-        const T* s = S + ch * g.P + rs * W;
-        T* v = vrow + ch * W;
-        for (int64_t col = lo; col < hi; ++col) v[col] = s[col + dx];
-        for (int64_t col = 0; col < lo; ++col) v[col] = g.zeros ? T(0) : s[clamp_index(col + dx, W)];
-        for (int64_t col = hi; col < W; ++col) v[col] = g.zeros ? T(0) : s[clamp_index(col + dx, W)];
-      }
-      visit(n, wrow, static_cast<const T*>(vrow));
-    }
+// Rows of one state (C channels): either a full (C,H,W) slice or a ring of `ring_rows` rows.
+template <typename T>
+struct RowSource {
+  const T* full = nullptr;  // batch slice (C,H,W), or null for the ring
+  const T* ring = nullptr;  // (ring_rows, C, W)
+  int64_t ring_rows = 0, C = 0, P = 0, W = 0;
+  const T* row(int64_t ch, int64_t r) const {
+    return full ? full + ch * P + r * W : ring + ((r % ring_rows) * C + ch) * W;
   }
 };
 
-// One forward step over rows [begin, end) of the flattened (B*H) row index.
+struct Band {
+  int64_t b, r0, r1;  // batch index and own rows [r0, r1)
+};
+
+// Bands per image so that B*bands >= threads (every thread gets work when B is small).
+inline int64_t bands_per_image(int64_t B, int64_t H, int num_threads) {
+  const int64_t want = (std::max(num_threads, 1) + B - 1) / B;
+  return std::max<int64_t>(1, std::min<int64_t>(want, H));
+}
+
+// How many steps one sweep fuses: as many as keep the rows between the leading and trailing
+// step within ~1 MiB (a share of L2), and the halo under half a band.
+inline int group_steps(const Geometry& g, int64_t dd, int64_t band_rows, int remaining,
+                       size_t elem, int planes_per_row) {
+  if (dd == 0) return remaining;
+  const double row_bytes = static_cast<double>(g.W) * elem * planes_per_row;
+  const int64_t window = std::max<int64_t>(1, static_cast<int64_t>((1 << 20) / row_bytes));
+  int64_t m = 1 + (window - 1) / dd;
+  m = std::min<int64_t>(m, 1 + band_rows / (2 * dd));
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(m, remaining)));
+}
+
+// Sweeps band `band` through m levels. level_row(j, r, in, out, out_stride, own) computes row r
+// of level j (0-based) from level j-1 (`in`; level 0 reads `first`) into out[ch*out_stride+col].
+// Level m-1 writes own rows into `last` (batch slice, (C,H,W)); others into rings.
+template <typename T, typename LevelRow>
+void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T* first, T* last,
+                LevelRow&& level_row) {
+  const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
+  const int64_t ring_rows = 2 * dd + 1;
+  std::vector<T>& rings = scratch<T, kRings>(static_cast<size_t>(std::max(m - 1, 0) * ring_rows * C * W));
+  auto ring_of = [&](int j) { return rings.data() + j * ring_rows * C * W; };
+  const int64_t r_first = band.r0 - (m - 1) * dd, r_last = band.r1 - 1 + (m - 1) * dd;
+  for (int64_t R = r_first; R <= r_last; ++R) {
+    for (int j = 0; j < m; ++j) {
+      const int64_t r = R - j * dd;
+      const int64_t lo = std::max<int64_t>(0, band.r0 - (m - 1 - j) * dd);
+      const int64_t hi = std::min<int64_t>(H, band.r1 + (m - 1 - j) * dd);
+      if (r < lo || r >= hi) continue;
+      RowSource<T> in;
+      in.C = C, in.P = P, in.W = W, in.ring_rows = ring_rows;
+      if (j == 0) in.full = first;
+      else in.ring = ring_of(j - 1);
+      const bool own = r >= band.r0 && r < band.r1;
+      if (j == m - 1) level_row(j, r, in, last + r * W, P, own);
+      else level_row(j, r, in, ring_of(j) + (r % ring_rows) * C * W, W, own);
+    }
+  }
+}
+
+// The sizes of the fused groups that cover `steps` steps, in order.
+inline std::vector<int> plan_groups(const Geometry& g, int64_t dd, int64_t band_rows, int steps,
+                                    size_t elem, int planes) {
+  std::vector<int> out;
+  for (int done = 0; done < steps;) {
+    out.push_back(group_steps(g, dd, band_rows, steps - done, elem, planes));
+    done += out.back();
+  }
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------------
+// The hot loop: columns whose every neighbour lies inside the row, a block of columns at a
+// time with the block's weight sum and accumulator held in registers across all neighbours
+// (streaming them through memory once per neighbour costs more than the arithmetic).
+// a[n], q[n], s[n] point at the row of neighbour n, already shifted by its dx, so that
+// element `col` is the value for output column `col`. q == nullptr: no confidence.
+// GCC/clang generic vectors: 64 bytes, lowered to whatever the target clone has (four SSE
+// registers by default, one AVX-512 register where available).
 template <typename T>
-void forward_rows(const Geometry& g, const ForwardBuffers<T>& buf, const T* S, T* out, bool blend,
-                  int64_t begin, int64_t end) {
-  const int64_t W = g.W, C = g.C, P = g.P;
-  std::vector<T>& tmp = scratch<T>(static_cast<size_t>(W * (2 * C + 2)));
+struct Vec64 {
+  typedef T type __attribute__((vector_size(64)));
+  static constexpr int lanes = 64 / sizeof(T);
+};
+
+template <typename V, typename T>
+inline __attribute__((always_inline)) V load(const T* p) {
+  V v;
+  std::memcpy(&v, p, sizeof(V));
+  return v;
+}
+template <typename V, typename T>
+inline __attribute__((always_inline)) void store(T* p, const V& v) {
+  std::memcpy(p, &v, sizeof(V));
+}
+
+template <typename T, bool kConf, bool kSum, bool kAcc = true>
+inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a,
+                                                        const T* const* q, const T* const* s,
+                                                        int64_t c0, int64_t c1, T* wsum, T* acc) {
+  using V = typename Vec64<T>::type;
+  constexpr int L = Vec64<T>::lanes;
+  int64_t col = c0;
+  for (; col + 2 * L <= c1; col += 2 * L) {
+    V ws0 = {}, ws1 = {}, ac0 = {}, ac1 = {};
+    for (int n = 0; n < nb; ++n) {
+      V w0 = load<V>(a[n] + col), w1 = load<V>(a[n] + col + L);
+      if (kConf) {
+        w0 *= load<V>(q[n] + col);
+        w1 *= load<V>(q[n] + col + L);
+      }
+      if (kSum) {
+        ws0 += w0;
+        ws1 += w1;
+      }
+      if (kAcc) {
+        ac0 += w0 * load<V>(s[n] + col);
+        ac1 += w1 * load<V>(s[n] + col + L);
+      }
+    }
+    if (kSum) {
+      store(wsum + col, load<V>(wsum + col) + ws0);
+      store(wsum + col + L, load<V>(wsum + col + L) + ws1);
+    }
+    if (kAcc) {
+      store(acc + col, load<V>(acc + col) + ac0);
+      store(acc + col + L, load<V>(acc + col + L) + ac1);
+    }
+  }
+  for (; col < c1; ++col) {
+    T ws = 0, ac = 0;
+    for (int n = 0; n < nb; ++n) {
+      const T w = kConf ? a[n][col] * q[n][col] : a[n][col];
+      ws += w;
+      if (kAcc) ac += w * s[n][col];
+    }
+    if (kSum) wsum[col] += ws;
+    if (kAcc) acc[col] += ac;
+  }
+}
+
+// Compiled for several instruction sets, chosen at load time (GCC/clang function
+// multiversioning), so one portable build still runs AVX-512 or AVX2 where the CPU has them.
+#if defined(__x86_64__) && defined(__ELF__) && !defined(SSPN_NO_MULTIVERSION)
+#define SSPN_MULTIVERSION __attribute__((target_clones("avx512f", "avx2,fma", "default")))
+#else
+#define SSPN_MULTIVERSION
+#endif
+
+#define SSPN_INTERIOR(T, NAME)                                                                 \
+  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* q, const T* const* s, \
+                              int64_t c0, int64_t c1, T* wsum, T* acc, bool sum) {            \
+    if (q) {                                                                                   \
+      if (sum) interior_impl<T, true, true>(nb, a, q, s, c0, c1, wsum, acc);                   \
+      else interior_impl<T, true, false>(nb, a, q, s, c0, c1, wsum, acc);                      \
+    } else {                                                                                   \
+      if (sum) interior_impl<T, false, true>(nb, a, q, s, c0, c1, wsum, acc);                  \
+      else interior_impl<T, false, false>(nb, a, q, s, c0, c1, wsum, acc);                     \
+    }                                                                                          \
+  }
+SSPN_INTERIOR(float, interior_f32)
+SSPN_INTERIOR(double, interior_f64)
+#undef SSPN_INTERIOR
+
+// sum += sum_n a[n] * h[n] over columns [c0, c1): the backward's gather of dL/dS.
+#define SSPN_GATHER(T, NAME)                                                                   \
+  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* h, int64_t c0,       \
+                              int64_t c1, T* sum) {                                            \
+    interior_impl<T, true, true, false>(nb, a, h, nullptr, c0, c1, sum, nullptr);              \
+  }
+SSPN_GATHER(float, gather_f32)
+SSPN_GATHER(double, gather_f64)
+#undef SSPN_GATHER
+inline void gather(int nb, const float* const* a, const float* const* h, int64_t c0, int64_t c1,
+                   float* sum) {
+  gather_f32(nb, a, h, c0, c1, sum);
+}
+inline void gather(int nb, const double* const* a, const double* const* h, int64_t c0,
+                   int64_t c1, double* sum) {
+  gather_f64(nb, a, h, c0, c1, sum);
+}
+
+inline void interior(int nb, const float* const* a, const float* const* q, const float* const* s,
+                     int64_t c0, int64_t c1, float* wsum, float* acc, bool sum) {
+  interior_f32(nb, a, q, s, c0, c1, wsum, acc, sum);
+}
+inline void interior(int nb, const double* const* a, const double* const* q,
+                     const double* const* s, int64_t c0, int64_t c1, double* wsum, double* acc,
+                     bool sum) {
+  interior_f64(nb, a, q, s, c0, c1, wsum, acc, sum);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Forward row: out row r of x'_t (blended if `blend`) from the rows of S_t in `S`.
+template <typename T>
+void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int64_t r,
+                 const RowSource<T>& S, T* out, int64_t out_stride, bool blend) {
+  const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
+  std::vector<T>& tmp = scratch<T, kRow>(static_cast<size_t>(W * (C + 1)));
   T* wsum = tmp.data();
-  T* wrow = wsum + W;
-  T* vrow = wrow + W;
-  T* acc = vrow + C * W;
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / g.H, r = row % g.H;
-    const T* aff = buf.affinity + b * g.K * P;
-    RowGather<T> gather{g, aff, buf.confidence ? buf.confidence + b * P : nullptr, S + b * C * P};
-    std::fill(wsum, wsum + W, T(0));
-    std::fill(acc, acc + C * W, T(0));
-    gather.run(r, wrow, vrow, [&](int, const T* w, const T* v) {
-      for (int64_t col = 0; col < W; ++col) wsum[col] += w[col];
-      if (!v) return;
-      for (int64_t ch = 0; ch < C; ++ch) {
-        T* a = acc + ch * W;
-        const T* vv = v + ch * W;
-        for (int64_t col = 0; col < W; ++col) a[col] += w[col] * vv[col];
+  T* acc = wsum + W;
+  std::fill(wsum, wsum + W, T(0));
+  std::fill(acc, acc + C * W, T(0));
+  const T* aff = buf.affinity + b * g.K * P;
+  const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
+  // Neighbours whose row is usable (inside, or clamped with replicate padding).
+  constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
+  const T* an[kMaxNb];
+  const T* qn[kMaxNb];
+  const T* sn[kMaxNb];
+  int64_t rs_of[kMaxNb];
+  int dx_of[kMaxNb];
+  int nb = 0;
+  int64_t lo_all = 0, hi_all = W;
+  for (int n = 0; n < g.neighbours; ++n) {
+    const T* a = aff + g.channel[n] * P + r * W;
+    const int64_t rr = r + g.dy[n];
+    if ((rr < 0 || rr >= H) && g.zeros) {
+      // Outside: no value, but the weight stays unless the confidence (zero outside) drops it.
+      if (!conf)
+        for (int64_t col = 0; col < W; ++col) wsum[col] += a[col];
+      continue;
+    }
+    const int64_t rs = clamp_index(rr, H);
+    const int dx = g.dx[n];
+    int64_t lo, hi;
+    inside_columns(W, dx, lo, hi);
+    lo_all = std::max(lo_all, lo);
+    hi_all = std::min(hi_all, hi);
+    an[nb] = a;
+    qn[nb] = conf ? conf + rs * W + dx : nullptr;
+    rs_of[nb] = rs;
+    dx_of[nb] = dx;
+    ++nb;
+  }
+  if (hi_all < lo_all) hi_all = lo_all;
+  for (int64_t ch = 0; ch < C; ++ch) {
+    for (int i = 0; i < nb; ++i) sn[i] = S.row(ch, rs_of[i]) + dx_of[i];
+    interior(nb, an, conf ? qn : nullptr, sn, lo_all, hi_all, wsum, acc + ch * W, ch == 0);
+  }
+  // Columns near the left and right edges, where some neighbour falls outside.
+  auto edge = [&](int64_t col) {
+    for (int i = 0; i < nb; ++i) {
+      const int64_t cc = col + dx_of[i];
+      const bool inside = cc >= 0 && cc < W;
+      const T* q = conf ? conf + rs_of[i] * W : nullptr;
+      if (!inside && g.zeros) {
+        if (!q) wsum[col] += an[i][col];
+        continue;
       }
-    });
-    const T* ac = g.derived_centre ? nullptr : aff + g.centre_channel * P + r * W;
-    const T* sw = blend ? buf.sparse_weight + b * P + r * W : nullptr;
-    for (int64_t ch = 0; ch < C; ++ch) {
-      const int64_t o = (b * C + ch) * P + r * W;
-      const T* y = (g.current ? S + o : buf.x + o);
-      const T* a = acc + ch * W;
-      T* dst = out + o;
-      if (ac) {
-        for (int64_t col = 0; col < W; ++col) dst[col] = ac[col] * y[col] + a[col];
-      } else {
-        for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - wsum[col]) * y[col] + a[col];
-      }
-      if (sw) {
-        const T* s = buf.sparse + o;
-        for (int64_t col = 0; col < W; ++col) dst[col] = sw[col] * s[col] + (T(1) - sw[col]) * dst[col];
-      }
+      const int64_t cs = clamp_index(cc, W);
+      const T w = an[i][col] * (q ? q[cs] : T(1));
+      wsum[col] += w;
+      for (int64_t ch = 0; ch < C; ++ch) acc[ch * W + col] += w * S.row(ch, rs_of[i])[cs];
+    }
+  };
+  for (int64_t col = 0; col < lo_all; ++col) edge(col);
+  for (int64_t col = hi_all; col < W; ++col) edge(col);
+
+  const T* ac = g.derived_centre ? nullptr : aff + g.centre_channel * P + r * W;
+  const T* sw = blend ? buf.sparse_weight + b * P + r * W : nullptr;
+  for (int64_t ch = 0; ch < C; ++ch) {
+    const T* y = g.current ? S.row(ch, r) : buf.x + (b * C + ch) * P + r * W;
+    const T* a = acc + ch * W;
+    T* dst = out + ch * out_stride;
+    if (ac) {
+      for (int64_t col = 0; col < W; ++col) dst[col] = ac[col] * y[col] + a[col];
+    } else {
+      for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - wsum[col]) * y[col] + a[col];
+    }
+    if (sw) {
+      const T* s = buf.sparse + (b * C + ch) * P + r * W;
+      for (int64_t col = 0; col < W; ++col) dst[col] = sw[col] * s[col] + (T(1) - sw[col]) * dst[col];
     }
   }
 }
@@ -201,8 +395,9 @@ void blend_rows(const Geometry& g, const T* x, const T* sparse, const T* sw, T* 
 std::string validate(const PropagateConfig& cfg) {
   if (cfg.batch < 0 || cfg.channels < 0 || cfg.height < 0 || cfg.width < 0)
     return "shape must be non-negative";
-  if (cfg.kernel_size < 1 || cfg.kernel_size % 2 == 0)
-    return "kernel_size must be a positive odd number, got " + std::to_string(cfg.kernel_size);
+  if (cfg.kernel_size < 1 || cfg.kernel_size % 2 == 0 || cfg.kernel_size > kMaxKernel)
+    return "kernel_size must be odd and in [1, " + std::to_string(kMaxKernel) + "], got " +
+           std::to_string(cfg.kernel_size);
   if (cfg.dilation < 1) return "dilation must be >= 1, got " + std::to_string(cfg.dilation);
   if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
   const int kk = cfg.kernel_size * cfg.kernel_size;
@@ -226,18 +421,16 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
     std::memcpy(buf.out, buf.x, sizeof(T) * n);
     return;
   }
-  // States S_0..S_{T-1} go to buf.states when the backward needs them; otherwise two
-  // ping-pong buffers, one of them the output, chosen so that the last step writes the output.
-  std::vector<T> spare;
-  auto state = [&](int t) -> T* {
-    if (t == T_) return buf.out;
-    if (buf.states) return buf.states + t * n;
-    if (spare.empty()) spare.resize(n);
-    return ((T_ - t) % 2 == 0) ? buf.out : spare.data();
-  };
+  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
+  // S_0 is x, or blend(x) with inject=before (then it needs a buffer of its own).
+  std::unique_ptr<Workspace> s0;
   const T* S0 = buf.x;
   if (g.sparse && cfg.inject == Inject::Before) {
-    T* dst = state(0);
+    T* dst = buf.states;
+    if (!dst) {
+      s0 = std::make_unique<Workspace>(sizeof(T) * n);
+      dst = static_cast<T*>(s0->data());
+    }
     parallel_for(rows, num_threads, [&](int64_t b, int64_t e) {
       blend_rows(g, buf.x, buf.sparse, buf.sparse_weight, dst, b, e);
     });
@@ -246,128 +439,175 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
     std::memcpy(buf.states, buf.x, sizeof(T) * n);
     S0 = buf.states;
   }
+  // Group boundaries: each group reads the state at its first step and writes the state after
+  // its last: into states[] when saving, else alternately into `out` and `spare`, arranged so
+  // that the last group writes `out` and no group writes the buffer it reads.
+  const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
+  const int64_t band_rows = (g.H + bpi - 1) / bpi;
+  const std::vector<int> groups =
+      plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
+  std::unique_ptr<Workspace> spare;
+  if (!buf.states && groups.size() > 1) spare = std::make_unique<Workspace>(sizeof(T) * n);
   const T* S = S0;
-  for (int t = 0; t < T_; ++t) {
-    T* dst = state(t + 1);
-    const bool blend = g.blends(t, cfg.inject);
-    parallel_for(rows, num_threads,
-                 [&](int64_t b, int64_t e) { forward_rows(g, buf, S, dst, blend, b, e); });
+  int done = 0;
+  for (size_t gi = 0; gi < groups.size(); ++gi) {
+    const int m = groups[gi];
+    const int t_end = done + m;
+    T* dst;
+    if (t_end == T_) dst = buf.out;
+    else if (buf.states) dst = buf.states + t_end * n;
+    else dst = ((groups.size() - 1 - gi) % 2 == 0) ? buf.out : static_cast<T*>(spare->data());
+    const int t0 = done;
+    parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        Band band{item / bpi, (item % bpi) * band_rows, 0};
+        band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
+        if (band.r0 >= band.r1) continue;
+        const int64_t bo = band.b * g.C * g.P;
+        sweep_band<T>(g, band, m, dd, S + bo, dst + bo,
+                      [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
+                        const int t = t0 + j;
+                        forward_row(g, buf, band.b, r, in, out, stride, g.blends(t, cfg.inject));
+                        // Intermediate states the backward needs: own rows only.
+                        if (buf.states && own && j + 1 < m) {
+                          for (int64_t ch = 0; ch < g.C; ++ch)
+                            std::copy(out + ch * stride, out + ch * stride + g.W,
+                                      buf.states + (t + 1) * n + bo + ch * g.P + r * g.W);
+                        }
+                      });
+      }
+    });
     S = dst;
+    done = t_end;
+  }
+}
+namespace {
+
+// The weights of row r: w_n = a_n * q(nb_n) for every neighbour into wn (NB rows of W), and
+// w_c into wc. Iteration-independent, so the backward's final pass computes them once per row.
+template <typename T>
+void weights_row(const Geometry& g, const T* aff, const T* conf, int64_t r, T* wn, T* wc) {
+  const int64_t W = g.W, P = g.P, H = g.H;
+  std::fill(wc, wc + W, T(0));
+  for (int n = 0; n < g.neighbours; ++n) {
+    const T* a = aff + g.channel[n] * P + r * W;
+    T* w = wn + n * W;
+    const int64_t rr = r + g.dy[n];
+    const int dx = g.dx[n];
+    if ((rr < 0 || rr >= H) && g.zeros) {
+      for (int64_t col = 0; col < W; ++col) w[col] = conf ? T(0) : a[col];
+    } else {
+      const T* q = conf ? conf + clamp_index(rr, H) * W : nullptr;
+      int64_t lo, hi;
+      inside_columns(W, dx, lo, hi);
+      if (q) {
+        for (int64_t col = lo; col < hi; ++col) w[col] = a[col] * q[col + dx];
+      } else {
+        std::copy(a + lo, a + hi, w + lo);
+      }
+      for (int64_t col = 0; col < lo; ++col)
+        w[col] = g.zeros ? (q ? T(0) : a[col]) : a[col] * (q ? q[clamp_index(col + dx, W)] : T(1));
+      for (int64_t col = hi; col < W; ++col)
+        w[col] = g.zeros ? (q ? T(0) : a[col]) : a[col] * (q ? q[clamp_index(col + dx, W)] : T(1));
+    }
+    for (int64_t col = 0; col < W; ++col) wc[col] += w[col];
+  }
+  if (g.derived_centre) {
+    for (int64_t col = 0; col < W; ++col) wc[col] = T(1) - wc[col];
+  } else {
+    const T* ac = aff + g.centre_channel * P + r * W;
+    std::copy(ac, ac + W, wc);
   }
 }
 
-namespace {
-
-// Accumulators of the backward, owned per pixel so that no two threads write one element.
+// Backward sweep of step t at row r: dL/dS_t row r from the rows of dL/dS_{t+1} in `gin`,
+//   dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
+// h = (1-sw) dL/dS_{t+1} when step t blends. Only this chain runs in the sweep; what the
+// gradients of the weights need is summed afterwards in one pass (accumulate_rows).
 template <typename T>
-struct BackwardState {
-  std::vector<T> G;        // (B, neighbours+1, H, W): dL/dw_n summed over steps; last = centre
-  std::vector<T> grad_a, grad_b;  // ping-pong dL/dS_{t+1}, dL/dS_t
-  std::vector<T> grad_x0;  // (B,C,H,W) centre="initial": the x used as Y in every step
-};
-
-// Backward of step t over rows [begin, end): reads dL/dS_{t+1} (gin) and S_t, writes dL/dS_t
-// (gout), and adds this step's share to G, grad_sparse, grad_sparse_weight and grad_x0.
-template <typename T>
-void backward_rows(const Geometry& g, const BackwardBuffers<T>& buf, BackwardState<T>& st,
-                   const T* S, const T* gin, T* gout, bool blend, int64_t begin, int64_t end) {
+inline __attribute__((always_inline)) void backward_gather_row(
+    const Geometry& g, const BackwardBuffers<T>& buf, const T* wc_plane, int64_t b, int64_t r,
+    const RowSource<T>& gin, T* gout, int64_t out_stride, bool blend) {
   const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
   const int NB = g.neighbours;
-  std::vector<T>& tmp = scratch<T>(static_cast<size_t>(W * (4 * C + 3)));
-  T* wsum = tmp.data();
-  T* wrow = wsum + W;
-  T* vrow = wrow + W;      // C*W
-  T* acc = vrow + C * W;   // C*W: sum_n w_n v_n
-  T* h = acc + C * W;      // C*W: dL/dx'_t at own pixels
-  T* col_sum = h + C * W;  // W
-  T* gsum = col_sum + W;   // C*W  gathered
-  (void)col_sum;
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / H, r = row % H;
-    const T* aff = buf.affinity + b * g.K * P;
-    const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
-    const T* sw = g.sparse ? buf.sparse_weight + b * P : nullptr;
-    const T* Sb = S + b * C * P;
-    const T* gb = gin + b * C * P;
-    T* Gb = st.G.data() + b * (NB + 1) * P;
-
-    // Own part: h = dL/dx'_t at this row; G_n += sum_ch h * v_n.
-    for (int64_t ch = 0; ch < C; ++ch) {
-      const T* gi = gb + ch * P + r * W;
-      T* hh = h + ch * W;
-      if (blend) {
-        const T* w = sw + r * W;
-        for (int64_t col = 0; col < W; ++col) hh[col] = (T(1) - w[col]) * gi[col];
-      } else {
-        std::copy(gi, gi + W, hh);
-      }
-    }
-    std::fill(wsum, wsum + W, T(0));
-    std::fill(acc, acc + C * W, T(0));
-    RowGather<T> gather{g, aff, conf, Sb};
-    gather.run(r, wrow, vrow, [&](int n, const T* w, const T* v) {
-      for (int64_t col = 0; col < W; ++col) wsum[col] += w[col];
-      if (!v) return;
-      T* Gn = Gb + n * P + r * W;
+  std::vector<T>& tmp = scratch<T, kBackwardRow>(static_cast<size_t>(W * C));
+  T* gsum = tmp.data();  // C*W
+  const T* wc = wc_plane + b * P + r * W;
+  const T* aff = buf.affinity + b * g.K * P;
+  const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
+  const T* sw = g.sparse ? buf.sparse_weight + b * P : nullptr;
+  // Gather part: dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c h.
+  std::fill(gsum, gsum + C * W, T(0));
+  if (g.zeros) {
+    // One source pixel i = j - off_n per neighbour. h at the source rows is (1-sw)*g when the
+    // step blends: computed once per distinct source row, not once per neighbour.
+    const int k = g.kernel_size;
+    std::vector<T>& hb = scratch<T, kGatherRows>(static_cast<size_t>(k * C * W));
+    int64_t src_row[kMaxKernel];
+    for (int u = 0; u < k; ++u) {
+      const int64_t ri = r - (u - k / 2) * static_cast<int64_t>(g.dilation);
+      src_row[u] = ri;
+      if (!blend || ri < 0 || ri >= H) continue;
+      const T* w = sw + ri * W;
       for (int64_t ch = 0; ch < C; ++ch) {
-        const T* vv = v + ch * W;
-        const T* hh = h + ch * W;
-        T* a = acc + ch * W;
-        for (int64_t col = 0; col < W; ++col) {
-          a[col] += w[col] * vv[col];
-          Gn[col] += hh[col] * vv[col];
-        }
-      }
-    });
-    // wsum becomes w_c.
-    if (g.derived_centre) {
-      for (int64_t col = 0; col < W; ++col) wsum[col] = T(1) - wsum[col];
-    } else {
-      const T* ac = aff + g.centre_channel * P + r * W;
-      std::copy(ac, ac + W, wsum);
-    }
-    const T* wc = wsum;
-    T* Gc = Gb + NB * P + r * W;
-    for (int64_t ch = 0; ch < C; ++ch) {
-      const int64_t o = (b * C + ch) * P + r * W;
-      const T* y = g.current ? Sb + ch * P + r * W : buf.x + o;
-      const T* hh = h + ch * W;
-      for (int64_t col = 0; col < W; ++col) Gc[col] += hh[col] * y[col];
-      if (blend) {
-        const T* gi = gb + ch * P + r * W;
-        const T* s = buf.sparse + o;
-        const T* w = sw + r * W;
-        T* gs = buf.grad_sparse + o;
-        T* gw = buf.grad_sparse_weight + b * P + r * W;
-        const T* a = acc + ch * W;
-        for (int64_t col = 0; col < W; ++col) {
-          const T xp = wc[col] * y[col] + a[col];
-          gs[col] += w[col] * gi[col];
-          gw[col] += (s[col] - xp) * gi[col];
-        }
-      }
-      if (!g.current) {
-        T* gx0 = st.grad_x0.data() + o;
-        for (int64_t col = 0; col < W; ++col) gx0[col] += wc[col] * hh[col];
+        const T* gi = gin.row(ch, ri);
+        T* dst = hb.data() + (u * C + ch) * W;
+        for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - w[col]) * gi[col];
       }
     }
-
-    // Gather part: dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c h.
-    std::fill(gsum, gsum + C * W, T(0));
+    constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
+    const T* ap[kMaxNb];
+    const T* hp[kMaxNb];
+    int64_t ri_of[kMaxNb];
+    int u_of[kMaxNb];
+    int dx_of[kMaxNb];
+    int nb = 0;
+    int64_t c_lo = 0, c_hi = W;
     for (int n = 0; n < NB; ++n) {
+      const int u = g.dy[n] / g.dilation + k / 2;
+      const int64_t ri = src_row[u];
+      if (ri < 0 || ri >= H) continue;
+      const int dx = g.dx[n];
+      c_lo = std::max<int64_t>(c_lo, dx);
+      c_hi = std::min<int64_t>(c_hi, W + dx);
+      ap[nb] = aff + g.channel[n] * P + ri * W - dx;
+      ri_of[nb] = ri;
+      u_of[nb] = u;
+      dx_of[nb] = dx;
+      ++nb;
+    }
+    c_lo = std::min<int64_t>(c_lo, W);
+    c_hi = std::max<int64_t>(c_hi, c_lo);
+    for (int64_t ch = 0; ch < C; ++ch) {
+      for (int i = 0; i < nb; ++i)
+        hp[i] = (blend ? hb.data() + (u_of[i] * C + ch) * W : gin.row(ch, ri_of[i])) - dx_of[i];
+      T* out = gsum + ch * W;
+      gather(nb, ap, hp, c_lo, c_hi, out);
+      auto edge = [&](int64_t col) {
+        for (int i = 0; i < nb; ++i) {
+          const int64_t ci = col - dx_of[i];
+          if (ci >= 0 && ci < W) out[col] += ap[i][col] * hp[i][col];
+        }
+      };
+      for (int64_t col = 0; col < c_lo; ++col) edge(col);
+      for (int64_t col = c_hi; col < W; ++col) edge(col);
+    }
+  } else {
+  for (int n = 0; n < NB; ++n) {
       int64_t r_lo, r_hi;
       sources_of(r, g.dy[n], H, g.zeros, r_lo, r_hi);
       const int dx = g.dx[n];
       const T* an = aff + g.channel[n] * P;
+      // Columns with exactly one source column ci = col - dx (all with zero padding; all but
+      // the two border columns with replicate padding).
+      const int64_t c_lo = std::max<int64_t>(std::max<int64_t>(0, dx), g.zeros ? 0 : 1);
+      const int64_t c_hi = std::min<int64_t>(std::min<int64_t>(W, W + dx), g.zeros ? W : W - 1);
       for (int64_t ri = r_lo; ri <= r_hi; ++ri) {
         const T* a_row = an + ri * W;
         const T* w_row = blend ? sw + ri * W : nullptr;
         for (int64_t ch = 0; ch < C; ++ch) {
-          const T* g_row = gb + ch * P + ri * W;
+          const T* g_row = gin.row(ch, ri);
           T* out = gsum + ch * W;
-          // Interior columns: exactly one source column ci = col - dx.
-          const int64_t c_lo = std::max<int64_t>(std::max<int64_t>(0, dx), g.zeros ? 0 : 1);
-          const int64_t c_hi = std::min<int64_t>(std::min<int64_t>(W, W + dx), g.zeros ? W : W - 1);
           if (w_row) {
             for (int64_t col = c_lo; col < c_hi; ++col) {
               const int64_t ci = col - dx;
@@ -376,102 +616,260 @@ void backward_rows(const Geometry& g, const BackwardBuffers<T>& buf, BackwardSta
           } else {
             for (int64_t col = c_lo; col < c_hi; ++col) out[col] += a_row[col - dx] * g_row[col - dx];
           }
-          // Border columns with replicate padding read by a range of sources.
-          auto border = [&](int64_t col) {
-            int64_t lo, hi;
-            sources_of(col, dx, W, g.zeros, lo, hi);
-            T s = 0;
-            for (int64_t ci = lo; ci <= hi; ++ci)
-              s += a_row[ci] * (w_row ? (T(1) - w_row[ci]) : T(1)) * g_row[ci];
-            out[col] += s;
-          };
           if (!g.zeros) {
-            if (c_lo > 0 || W == 1) border(0);
-            if (W > 1 && c_hi < W) border(W - 1);
+            // Border columns are read by a range of sources with replicate padding.
+            auto border = [&](int64_t col) {
+              int64_t lo, hi;
+              sources_of(col, dx, W, false, lo, hi);
+              T acc_b = 0;
+              for (int64_t ci = lo; ci <= hi; ++ci)
+                acc_b += a_row[ci] * (w_row ? (T(1) - w_row[ci]) : T(1)) * g_row[ci];
+              out[col] += acc_b;
+            };
+            border(0);
+            if (W > 1) border(W - 1);
           }
-          // Zero padding: columns outside [c_lo, c_hi) have no source.
         }
       }
     }
+  }
+  const T* q = conf ? conf + r * W : nullptr;
+  const T* w = blend ? sw + r * W : nullptr;
+  for (int64_t ch = 0; ch < C; ++ch) {
+    T* dst = gout + ch * out_stride;
+    const T* gs = gsum + ch * W;
+    const T* gi = gin.row(ch, r);
+    for (int64_t col = 0; col < W; ++col) {
+      T v = q ? q[col] * gs[col] : gs[col];
+      if (g.current) v += wc[col] * (w ? (T(1) - w[col]) * gi[col] : gi[col]);
+      dst[col] = v;
+    }
+  }
+}
+
+// The final pass of the backward, for rows [begin, end): with dL/dS_{t+1} of every step at
+// hand (gS(t+1)), sums over steps, per pixel i,
+//   G_n(i) = sum_t sum_ch h_t(i) S_t(nb_n(i)),   G_c(i) = sum_t sum_ch h_t(i) Y_t(i),
+// and grad_sparse, grad_sparse_weight (recomputing x'_t from S_t), the initial-centre and
+// pre-blend terms of grad_x; then writes grad_affinity and, for grad_confidence, E_n.
+template <typename T>
+inline __attribute__((always_inline)) void accumulate_rows(
+    const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<T>& buf,
+    const T* const* gS, T* E, int64_t begin, int64_t end) {
+  const int64_t W = g.W, C = g.C, P = g.P, H = g.H, n_all = g.B * C * P;
+  const int NB = g.neighbours;
+  const int T_ = g.iterations;
+  std::vector<T>& tmp = scratch<T, kRow>(static_cast<size_t>(W * (2 * NB + 6 + 2 * C)));
+  T* wn = tmp.data();       // NB*W
+  T* G = wn + NB * W;       // (NB+1)*W, last row = centre
+  T* wc = G + (NB + 1) * W; // W
+  T* h = wc + W;            // W
+  T* xp = h + W;            // W
+  T* v = xp + W;            // W
+  T* gx0 = v + W;           // C*W
+  T* gw = gx0 + C * W;      // W  grad_sparse_weight row
+  T* gsr = gw + W;          // C*W grad_sparse row
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / H, r = row % H;
+    const T* aff = buf.affinity + b * g.K * P;
+    const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
+    const T* swb = g.sparse ? buf.sparse_weight + b * P + r * W : nullptr;
+    weights_row(g, aff, conf, r, wn, wc);
+    std::fill(G, G + (NB + 1) * W, T(0));
+    std::fill(gx0, gx0 + C * W, T(0));
+    std::fill(gw, gw + W, T(0));
+    std::fill(gsr, gsr + C * W, T(0));
+    for (int t = 0; t < T_; ++t) {
+      const bool blend = g.blends(t, cfg.inject);
+      const T* S = buf.states + t * n_all + b * C * P;
+      for (int64_t ch = 0; ch < C; ++ch) {
+        const int64_t o = (b * C + ch) * P + r * W;
+        const T* gi = gS[t + 1] + o;
+        if (blend) {
+          for (int64_t col = 0; col < W; ++col) h[col] = (T(1) - swb[col]) * gi[col];
+        } else {
+          std::copy(gi, gi + W, h);
+        }
+        const T* y = g.current ? S + ch * P + r * W : buf.x + o;
+        for (int64_t col = 0; col < W; ++col) xp[col] = wc[col] * y[col];
+        for (int n = 0; n < NB; ++n) {
+          const int64_t rr = r + g.dy[n];
+          if ((rr < 0 || rr >= H) && g.zeros) continue;
+          const T* srow = S + ch * P + clamp_index(rr, H) * W;
+          const int dx = g.dx[n];
+          int64_t lo, hi;
+          inside_columns(W, dx, lo, hi);
+          const T* w = wn + n * W;
+          T* Gn = G + n * W;
+          if (g.zeros) {
+            for (int64_t col = lo; col < hi; ++col) {
+              const T s = srow[col + dx];
+              Gn[col] += h[col] * s;
+              xp[col] += w[col] * s;
+            }
+          } else {
+            for (int64_t col = 0; col < W; ++col) v[col] = srow[clamp_index(col + dx, W)];
+            for (int64_t col = 0; col < W; ++col) {
+              Gn[col] += h[col] * v[col];
+              xp[col] += w[col] * v[col];
+            }
+          }
+        }
+        T* Gc = G + NB * W;
+        for (int64_t col = 0; col < W; ++col) Gc[col] += h[col] * y[col];
+        if (blend) {
+          const T* s = buf.sparse + o;
+          T* gs = gsr + ch * W;
+          for (int64_t col = 0; col < W; ++col) {
+            gs[col] += swb[col] * gi[col];
+            gw[col] += (s[col] - xp[col]) * gi[col];
+          }
+        }
+        if (!g.current) {
+          T* g0 = gx0 + ch * W;
+          for (int64_t col = 0; col < W; ++col) g0[col] += wc[col] * h[col];
+        }
+      }
+    }
+    // grad_x from dL/dS_0 (already in grad_x): through S_0 = blend(x), plus the centre terms.
+    const bool pre_blend = g.sparse && cfg.inject == Inject::Before;
     for (int64_t ch = 0; ch < C; ++ch) {
-      T* dst = gout + (b * C + ch) * P + r * W;
-      const T* gs = gsum + ch * W;
-      const T* q = conf ? conf + r * W : nullptr;
-      const T* hh = h + ch * W;
+      const int64_t o = (b * C + ch) * P + r * W;
+      T* gx = buf.grad_x + o;
+      if (pre_blend) {
+        const T* s = buf.sparse + o;
+        const T* x = buf.x + o;
+        T* gs = gsr + ch * W;
+        for (int64_t col = 0; col < W; ++col) {
+          const T gS0 = gx[col];
+          gs[col] += swb[col] * gS0;
+          gw[col] += (s[col] - x[col]) * gS0;
+          gx[col] = (T(1) - swb[col]) * gS0;
+        }
+      }
+      if (!g.current) {
+        const T* g0 = gx0 + ch * W;
+        for (int64_t col = 0; col < W; ++col) gx[col] += g0[col];
+      }
+      if (g.sparse) std::copy(gsr + ch * W, gsr + (ch + 1) * W, buf.grad_sparse + o);
+    }
+    if (g.sparse) std::copy(gw, gw + W, buf.grad_sparse_weight + b * P + r * W);
+    // grad_affinity: E_n = dL/dw_n (minus dL/dw_c when the centre is derived), times q_n.
+    T* ga = buf.grad_affinity + b * g.K * P;
+    const T* Gc = G + NB * W;
+    for (int n = 0; n < NB; ++n) {
+      const T* Gn = G + n * W;
+      T* dst = ga + g.channel[n] * P + r * W;
+      T* e = E ? E + (b * NB + n) * P + r * W : nullptr;
       for (int64_t col = 0; col < W; ++col) {
-        T v = q ? q[col] * gs[col] : gs[col];
-        if (g.current) v += wc[col] * hh[col];
-        dst[col] = v;
+        const T en = g.derived_centre ? Gn[col] - Gc[col] : Gn[col];
+        if (e) e[col] = en;
+        dst[col] = en;
+      }
+    }
+    if (!g.derived_centre) std::copy(Gc, Gc + W, ga + g.centre_channel * P + r * W);
+    if (conf) {
+      // Multiply by q_n (zero outside with zero padding, clamped with replicate).
+      for (int n = 0; n < NB; ++n) {
+        T* dst = ga + g.channel[n] * P + r * W;
+        const int64_t rr = r + g.dy[n];
+        if ((rr < 0 || rr >= H) && g.zeros) {
+          std::fill(dst, dst + W, T(0));
+          continue;
+        }
+        const T* q = conf + clamp_index(rr, H) * W;
+        const int dx = g.dx[n];
+        int64_t lo, hi;
+        inside_columns(W, dx, lo, hi);
+        for (int64_t col = lo; col < hi; ++col) dst[col] *= q[col + dx];
+        for (int64_t col = 0; col < lo; ++col) dst[col] = g.zeros ? T(0) : dst[col] * q[clamp_index(col + dx, W)];
+        for (int64_t col = hi; col < W; ++col) dst[col] = g.zeros ? T(0) : dst[col] * q[clamp_index(col + dx, W)];
       }
     }
   }
 }
 
-// Final pass: grad_affinity from G, grad_confidence by gathering a_n * E_n, and dL/dx.
+// grad_confidence(j) = sum_n sum_{i: nb_n(i) = j} a_n(i) E_n(i), rows [begin, end).
 template <typename T>
-void weight_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, const BackwardState<T>& st,
-                      int64_t begin, int64_t end) {
+void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, const T* E,
+                          int64_t begin, int64_t end) {
   const int64_t W = g.W, P = g.P, H = g.H;
   const int NB = g.neighbours;
   for (int64_t row = begin; row < end; ++row) {
     const int64_t b = row / H, r = row % H;
-    const T* Gb = st.G.data() + b * (NB + 1) * P;
-    const T* Gc = Gb + NB * P;
-    const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
     const T* aff = buf.affinity + b * g.K * P;
-    T* ga = buf.grad_affinity + b * g.K * P;
-    // E_n = dL/d(a_n q_n) = G_n - G_c (derived centre) or G_n.
+    T* gq = buf.grad_confidence + b * P + r * W;
+    std::fill(gq, gq + W, T(0));
     for (int n = 0; n < NB; ++n) {
-      const T* Gn = Gb + n * P + r * W;
-      const T* gc = Gc + r * W;
-      T* dst = ga + g.channel[n] * P + r * W;
-      const int64_t rr = r + g.dy[n];
-      const bool row_inside = rr >= 0 && rr < H;
-      const T* q = nullptr;
-      if (conf && (row_inside || !g.zeros)) q = conf + clamp_index(rr, H) * W;
+      int64_t r_lo, r_hi;
+      sources_of(r, g.dy[n], H, g.zeros, r_lo, r_hi);
       const int dx = g.dx[n];
-      for (int64_t col = 0; col < W; ++col) {
-        const T e = g.derived_centre ? Gn[col] - gc[col] : Gn[col];
-        T qn;
-        if (!conf) {
-          qn = T(1);
-        } else if (!q) {
-          qn = T(0);
-        } else {
-          const int64_t cc = col + dx;
-          if (cc >= 0 && cc < W) qn = q[cc];
-          else qn = g.zeros ? T(0) : q[clamp_index(cc, W)];
-        }
-        dst[col] = e * qn;
-      }
-    }
-    if (!g.derived_centre) {
-      const T* gc = Gc + r * W;
-      std::copy(gc, gc + W, ga + g.centre_channel * P + r * W);
-    }
-    if (conf) {
-      T* gq = buf.grad_confidence + b * P + r * W;
-      std::fill(gq, gq + W, T(0));
-      for (int n = 0; n < NB; ++n) {
-        int64_t r_lo, r_hi;
-        sources_of(r, g.dy[n], H, g.zeros, r_lo, r_hi);
-        const T* an = aff + g.channel[n] * P;
-        const T* Gn = Gb + n * P;
-        for (int64_t ri = r_lo; ri <= r_hi; ++ri) {
-          for (int64_t col = 0; col < W; ++col) {
+      const T* an = aff + g.channel[n] * P;
+      const T* En = E + (b * NB + n) * P;
+      for (int64_t ri = r_lo; ri <= r_hi; ++ri) {
+        const T* a_row = an + ri * W;
+        const T* e_row = En + ri * W;
+        // One source column ci = col - dx, except at replicate-padded borders.
+        const int64_t c_lo = std::max<int64_t>(std::max<int64_t>(0, dx), g.zeros ? 0 : 1);
+        const int64_t c_hi = std::min<int64_t>(std::min<int64_t>(W, W + dx), g.zeros ? W : W - 1);
+        for (int64_t col = c_lo; col < c_hi; ++col) gq[col] += a_row[col - dx] * e_row[col - dx];
+        if (!g.zeros) {
+          auto border = [&](int64_t col) {
             int64_t lo, hi;
-            sources_of(col, g.dx[n], W, g.zeros, lo, hi);
-            T s = 0;
-            for (int64_t ci = lo; ci <= hi; ++ci) {
-              const int64_t i = ri * W + ci;
-              s += an[i] * (g.derived_centre ? Gn[i] - Gc[i] : Gn[i]);
-            }
-            gq[col] += s;
-          }
+            sources_of(col, dx, W, false, lo, hi);
+            T acc = 0;
+            for (int64_t ci = lo; ci <= hi; ++ci) acc += a_row[ci] * e_row[ci];
+            gq[col] += acc;
+          };
+          border(0);
+          if (W > 1) border(W - 1);
         }
       }
     }
   }
+}
+
+// The two heavy backward loops, compiled per instruction set like `interior`.
+#define SSPN_BACKWARD_CLONES(T, SUFFIX)                                                         \
+  SSPN_MULTIVERSION void gather_row_##SUFFIX(const Geometry& g, const BackwardBuffers<T>& buf,  \
+                                             const T* wc, int64_t b, int64_t r,                 \
+                                             const RowSource<T>& gin, T* gout, int64_t stride,  \
+                                             bool blend) {                                      \
+    backward_gather_row<T>(g, buf, wc, b, r, gin, gout, stride, blend);                         \
+  }                                                                                             \
+  SSPN_MULTIVERSION void accumulate_##SUFFIX(const Geometry& g, const PropagateConfig& cfg,     \
+                                             const BackwardBuffers<T>& buf, const T* const* gS, \
+                                             T* E, int64_t begin, int64_t end) {                \
+    accumulate_rows<T>(g, cfg, buf, gS, E, begin, end);                                         \
+  }
+SSPN_BACKWARD_CLONES(float, f32)
+SSPN_BACKWARD_CLONES(double, f64)
+#undef SSPN_BACKWARD_CLONES
+inline void gather_row(const Geometry& g, const BackwardBuffers<float>& buf, const float* wc,
+                       int64_t b, int64_t r, const RowSource<float>& gin, float* gout,
+                       int64_t stride, bool blend) {
+  gather_row_f32(g, buf, wc, b, r, gin, gout, stride, blend);
+}
+inline void gather_row(const Geometry& g, const BackwardBuffers<double>& buf, const double* wc,
+                       int64_t b, int64_t r, const RowSource<double>& gin, double* gout,
+                       int64_t stride, bool blend) {
+  gather_row_f64(g, buf, wc, b, r, gin, gout, stride, blend);
+}
+inline void accumulate(const Geometry& g, const PropagateConfig& cfg,
+                       const BackwardBuffers<float>& buf, const float* const* gS, float* E,
+                       int64_t begin, int64_t end) {
+  accumulate_f32(g, cfg, buf, gS, E, begin, end);
+}
+inline void accumulate(const Geometry& g, const PropagateConfig& cfg,
+                       const BackwardBuffers<double>& buf, const double* const* gS, double* E,
+                       int64_t begin, int64_t end) {
+  accumulate_f64(g, cfg, buf, gS, E, begin, end);
+}
+
+// Buffers the kernels fill completely before reading: cached, not zero-initialised.
+template <typename T>
+std::unique_ptr<Workspace> uninitialized(int64_t n) {
+  return std::make_unique<Workspace>(sizeof(T) * static_cast<size_t>(std::max<int64_t>(n, 1)));
 }
 
 }  // namespace
@@ -481,9 +879,8 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
                         int num_threads) {
   const Geometry g(cfg);
   const int64_t n = g.B * g.C * g.P, rows = g.B * g.H;
-  const int64_t Kn = g.B * g.K * g.P;
   if (g.B * g.P == 0) return;
-  std::fill(buf.grad_affinity, buf.grad_affinity + Kn, T(0));
+  std::fill(buf.grad_affinity, buf.grad_affinity + g.B * g.K * g.P, T(0));
   if (buf.grad_confidence) std::fill(buf.grad_confidence, buf.grad_confidence + g.B * g.P, T(0));
   if (g.sparse) {
     std::fill(buf.grad_sparse, buf.grad_sparse + n, T(0));
@@ -495,52 +892,68 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
     std::memcpy(buf.grad_x, buf.grad_out, sizeof(T) * n);
     return;
   }
-  BackwardState<T> st;
-  st.G.assign(static_cast<size_t>(g.B * (g.neighbours + 1) * g.P), T(0));
-  st.grad_a.resize(n);
-  if (T_ > 1) st.grad_b.resize(n);
-  if (!g.current) st.grad_x0.assign(n, T(0));
-  const T* gin = buf.grad_out;
-  // The last step (t = 0) writes dL/dS_0 into grad_x directly.
-  for (int t = T_ - 1; t >= 0; --t) {
-    T* gout = t == 0 ? buf.grad_x : ((T_ - 1 - t) % 2 == 0 ? st.grad_a.data() : st.grad_b.data());
-    const T* S = buf.states + t * n;
-    const bool blend = g.blends(t, cfg.inject);
-    parallel_for(rows, num_threads, [&](int64_t b, int64_t e) {
-      backward_rows(g, buf, st, S, gin, gout, blend, b, e);
-    });
-    gin = gout;
-  }
-  // Through S_0 = blend(x) (inject=before) and the initial-centre term.
-  const bool pre_blend = g.sparse && cfg.inject == Inject::Before;
-  parallel_for(rows, num_threads, [&](int64_t begin, int64_t end) {
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / g.H, r = row % g.H;
-      const T* w = g.sparse ? buf.sparse_weight + b * g.P + r * g.W : nullptr;
-      for (int64_t ch = 0; ch < g.C; ++ch) {
-        const int64_t o = (b * g.C + ch) * g.P + r * g.W;
-        T* gx = buf.grad_x + o;
-        if (pre_blend) {
-          const T* s = buf.sparse + o;
-          const T* x = buf.x + o;
-          T* gs = buf.grad_sparse + o;
-          T* gw = buf.grad_sparse_weight + b * g.P + r * g.W;
-          for (int64_t col = 0; col < g.W; ++col) {
-            const T gS = gx[col];
-            gs[col] += w[col] * gS;
-            gw[col] += (s[col] - x[col]) * gS;
-            gx[col] = (T(1) - w[col]) * gS;
-          }
-        }
-        if (!g.current) {
-          const T* g0 = st.grad_x0.data() + o;
-          for (int64_t col = 0; col < g.W; ++col) gx[col] += g0[col];
-        }
+  // dL/dS_t for t = 1..T-1 is kept (T-1 planes, like the states) for the final pass.
+  const auto hist = uninitialized<T>((T_ - 1) * n);
+  std::vector<T*> gS_table(T_ + 1);
+  for (int t = 0; t <= T_; ++t)
+    gS_table[t] = t == T_ ? const_cast<T*>(buf.grad_out)
+                          : (t == 0 ? buf.grad_x : static_cast<T*>(hist->data()) + (t - 1) * n);
+  auto gS = [&](int t) -> T* { return gS_table[t]; };
+  // w_c per pixel, for the current-centre term of the sweep (iteration-independent).
+  const auto wc_plane = uninitialized<T>(g.current ? g.B * g.P : 0);
+  if (g.current) {
+    parallel_for(rows, num_threads, [&](int64_t begin, int64_t end) {
+      std::vector<T>& wn = scratch<T, kRow>(static_cast<size_t>(g.W * g.neighbours));
+      for (int64_t row = begin; row < end; ++row) {
+        const int64_t b = row / g.H, r = row % g.H;
+        weights_row(g, buf.affinity + b * g.K * g.P,
+                    buf.confidence ? buf.confidence + b * g.P : nullptr, r, wn.data(),
+                    static_cast<T*>(wc_plane->data()) + b * g.P + r * g.W);
       }
-    }
-  });
+    });
+  }
+  // The sweep: steps T-1 .. 0 in fused groups (sweep_band); level j of a group is step
+  // t_hi - j, reading dL/dS_{t+1} and writing dL/dS_t, own rows also into the history.
+  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
+  const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
+  const int64_t band_rows = (g.H + bpi - 1) / bpi;
+  const std::vector<int> groups =
+      plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
+  int done = 0;
+  for (const int m : groups) {
+    const int t_hi = T_ - 1 - done;
+    const T* gin = gS(t_hi + 1);
+    T* gout = gS(t_hi - m + 1);
+    parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        Band band{item / bpi, (item % bpi) * band_rows, 0};
+        band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
+        if (band.r0 >= band.r1) continue;
+        const int64_t bo = band.b * g.C * g.P;
+        sweep_band<T>(g, band, m, dd, gin + bo, gout + bo,
+                      [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
+                        const int t = t_hi - j;
+                        gather_row(g, buf, static_cast<T*>(wc_plane->data()), band.b, r, in, out, stride,
+                                   g.blends(t, cfg.inject));
+                        if (own && j + 1 < m) {
+                          T* keep = gS(t) + bo;
+                          for (int64_t ch = 0; ch < g.C; ++ch)
+                            std::copy(out + ch * stride, out + ch * stride + g.W,
+                                      keep + ch * g.P + r * g.W);
+                        }
+                      });
+      }
+    });
+    done += m;
+  }
+  const auto E = uninitialized<T>(buf.grad_confidence ? g.B * g.neighbours * g.P : 0);
+  T* Ep = buf.grad_confidence ? static_cast<T*>(E->data()) : nullptr;
+  const T* const* table = gS_table.data();
   parallel_for(rows, num_threads,
-               [&](int64_t b, int64_t e) { weight_grad_rows(g, buf, st, b, e); });
+               [&](int64_t b, int64_t e) { accumulate(g, cfg, buf, table, Ep, b, e); });
+  if (Ep)
+    parallel_for(rows, num_threads,
+                 [&](int64_t b, int64_t e) { confidence_grad_rows(g, buf, Ep, b, e); });
 }
 
 template void propagate_forward<float>(const PropagateConfig&, const ForwardBuffers<float>&, int);

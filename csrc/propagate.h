@@ -8,6 +8,9 @@
 
 namespace sspn {
 
+// Largest kernel the kernels take (the per-row neighbour tables live on the stack).
+constexpr int kMaxKernel = 15;
+
 enum class Center { Current, Initial };
 enum class Padding { Zeros, Replicate };
 enum class Inject { After, Before };

@@ -12,6 +12,7 @@
 #include <thread>
 #include <vector>
 
+#include "parallel_for.h"
 #include "propagate.h"
 
 namespace py = pybind11;
@@ -221,6 +222,8 @@ PYBIND11_MODULE(_C, m) {
       py::arg("grad_sparse_weight"), py::arg("kernel_size"), py::arg("dilation"),
       py::arg("iterations"), py::arg("center"), py::arg("padding"), py::arg("inject"),
       py::arg("num_threads"), "Backward of forward(); writes every grad_* buffer.");
+  m.def("threading_backend", &sspn::threading_backend,
+        "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
   m.def(
       "hardware_threads", [] { return static_cast<int>(std::thread::hardware_concurrency()); },
       "std::thread::hardware_concurrency() as the library sees it.");

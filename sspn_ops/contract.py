@@ -30,10 +30,13 @@ def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
+MAX_KERNEL_SIZE = 15  # csrc/propagate.h kMaxKernel
+
+
 def check_kernel_size(kernel_size: object) -> None:
     check_int("kernel_size", kernel_size, 1)
-    if kernel_size % 2 == 0:  # type: ignore[operator]
-        raise ValueError(f"kernel_size must be odd (3, 5, 7, ...), got {kernel_size}")
+    if kernel_size % 2 == 0 or kernel_size > MAX_KERNEL_SIZE:  # type: ignore[operator]
+        raise ValueError(f"kernel_size must be odd and at most {MAX_KERNEL_SIZE} (3, 5, 7, ...), got {kernel_size}")
 
 
 def _check_tensor(name: str, t: object, ref: Tensor, shape: tuple[int, ...]) -> None:
