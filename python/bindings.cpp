@@ -14,6 +14,7 @@
 
 #include "parallel_for.h"
 #include "propagate.h"
+#include "workspace.h"
 
 namespace py = pybind11;
 
@@ -224,6 +225,10 @@ PYBIND11_MODULE(_C, m) {
       py::arg("num_threads"), "Backward of forward(); writes every grad_* buffer.");
   m.def("threading_backend", &sspn::threading_backend,
         "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
+  m.def("workspace_cached_bytes", &sspn::Workspace::cached_bytes,
+        "Bytes of scratch memory the kernels keep cached between calls.");
+  m.def("release_workspace", &sspn::Workspace::release_cached,
+        "Frees the scratch memory cached between calls.");
   m.def(
       "hardware_threads", [] { return static_cast<int>(std::thread::hardware_concurrency()); },
       "std::thread::hardware_concurrency() as the library sees it.");

@@ -148,3 +148,13 @@ def run(x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optio
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
     out, _ = propagate_cpu(*tensors, kernel_size, dilation, iterations, center, padding, inject, needs_grad)
     return out if work == dtype else out.to(dtype)
+
+
+def release_workspace() -> None:
+    """Frees the scratch memory the C++ kernels cache between calls (no-op without the extension)."""
+    if _C is not None:
+        _C.release_workspace()
+
+
+def workspace_cached_bytes() -> int:
+    return 0 if _C is None else int(_C.workspace_cached_bytes())

@@ -23,6 +23,8 @@ def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tens
     """
     B, C, H, W = t.shape
     k, pad = kernel_size, dilation * (kernel_size // 2)
+    if t.numel() == 0:  # unfold rejects empty channel or spatial dimensions
+        return t.new_zeros(B, C, k * k - 1, H, W)
     if padding == "zeros":
         cols = F.unfold(t, k, dilation=dilation, padding=pad)
     else:

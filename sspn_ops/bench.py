@@ -1,0 +1,151 @@
+"""The comparison behind ``sspn-ops bench``: every implementation of a workload, timed side by
+side in one process, forward and forward+backward, with peak memory.
+
+Implementations: ``cpu`` (or any backend name), ``reference`` (eager PyTorch) and ``compiled``
+(``torch.compile(fullgraph=True)`` of the reference). Ratios are against the eager reference and
+the compiled reference of the same run; medians of `repeat` runs after `warmup` runs.
+"""
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from functools import partial
+from typing import Callable, Optional, Sequence
+
+import torch
+
+from . import reference
+from .memory import peak_memory
+from .propagate import dilated_propagate
+from .workloads import WORKLOADS, Workload, trainable_tensors
+
+MODES = ("forward", "forward+backward")
+BASELINES = ("reference", "compiled")
+
+
+@dataclass
+class Measurement:
+    workload: str
+    mode: str
+    impl: str
+    median_ms: float
+    min_ms: float
+    runs: int
+    peak_mib: Optional[float]
+
+
+def machine_description(device: torch.device) -> str:
+    """The machine a table was measured on: CPU model and threads, or the GPU's name."""
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+
+
+def _propagate_fn(impl: str) -> Callable:
+    if impl == "reference" or impl == "compiled":
+        return reference.dilated_propagate
+    return partial(dilated_propagate, backend=impl)
+
+
+def _runner(workload: Workload, impl: str) -> Callable[[dict], torch.Tensor]:
+    prop = _propagate_fn(impl)
+
+    def run(inputs: dict) -> torch.Tensor:
+        return workload.run(prop, inputs)
+
+    return torch.compile(run, fullgraph=True) if impl == "compiled" else run
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
+    """Times one implementation of one workload in one mode; memory from one extra run."""
+    run = _runner(workload, impl)
+    params = trainable_tensors(inputs)
+
+    def once() -> None:
+        if mode == "forward":
+            with torch.no_grad():
+                run(inputs)
+        else:
+            out = run(inputs)
+            torch.autograd.grad(out, params, torch.ones_like(out))
+
+    for _ in range(warmup):
+        once()
+    _sync(device)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        once()
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    with peak_memory(device) as mem:
+        once()
+    return Measurement(workload.name, mode, impl, statistics.median(times), min(times), repeat, mem.mib)
+
+
+def run_comparison(
+    *,
+    workloads: Sequence[str] = ("sspn", "cspn"),
+    impls: Sequence[str] = ("cpu", "reference", "compiled"),
+    modes: Sequence[str] = MODES,
+    batch: int = 1,
+    height: int = 640,
+    width: int = 960,
+    device: str = "cpu",
+    repeat: int = 10,
+    warmup: int = 2,
+    progress: bool = True,
+) -> list[Measurement]:
+    """Measures every (workload, mode, impl); returns the measurements in that order."""
+    from tqdm.auto import tqdm
+
+    dev = torch.device(device)
+    tasks = [(w, m, i) for w in workloads for m in modes for i in impls]
+    results = []
+    bar = tqdm(tasks, disable=not progress, unit="run", dynamic_ncols=True)
+    for w, m, i in bar:
+        bar.set_description(f"{w} {m} {i}" + (" (compiling)" if i == "compiled" else ""))
+        wl = WORKLOADS[w]
+        inputs = wl.make_inputs(batch, height, width, device=dev, requires_grad=(m != "forward"))
+        # The eager reference is slow and its ratio is stable: fewer repeats keep the run short.
+        reps = max(1, repeat // 3) if i == "reference" else repeat
+        results.append(measure(wl, i, m, inputs, repeat=reps, warmup=warmup, device=dev))
+    return results
+
+
+def format_table(results: Sequence[Measurement], title: str) -> str:
+    """A plain-text table with speed-ups against the eager and compiled reference of the same run."""
+    base = {(r.workload, r.mode, r.impl): r.median_ms for r in results}
+    header = ["workload", "mode", "impl", "median ms", "min ms", "vs eager", "vs compiled", "extra peak MiB"]
+    rows = []
+    for r in results:
+        ratios = []
+        for b in BASELINES:
+            ref = base.get((r.workload, r.mode, b))
+            ratios.append(f"{ref / r.median_ms:.1f}x" if ref else "-")
+        mem = "-" if r.peak_mib is None else f"{r.peak_mib:.0f}"
+        rows.append([r.workload, r.mode, r.impl, f"{r.median_ms:.2f}", f"{r.min_ms:.2f}", *ratios, mem])
+    widths = [max(len(h), *(len(row[k]) for row in rows)) if rows else len(h) for k, h in enumerate(header)]
+    lines = [title, "  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
+
+
+def to_dicts(results: Sequence[Measurement]) -> list[dict]:
+    return [asdict(r) for r in results]

@@ -1,0 +1,116 @@
+"""The ``sspn-ops`` command (also ``python -m sspn_ops``)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Optional, Sequence
+
+from .workloads import WORKLOADS
+
+
+def _positive(value: str) -> int:
+    try:
+        v = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _csv(choices: Sequence[str], what: str):
+    def parse(value: str) -> list[str]:
+        items = [v.strip() for v in value.split(",") if v.strip()]
+        bad = [v for v in items if v not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"unknown {what} {bad or value!r}; choose from {', '.join(choices)}")
+        return items
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .backends import BACKENDS
+    from .bench import MODES
+
+    parser = argparse.ArgumentParser(prog="sspn-ops", description="Fast dilated spatial propagation (Sparse SPN) for PyTorch.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("bench", help="time our backends against the eager and compiled PyTorch reference",
+                       description="Times the SSPN schedule and CSPN's 24 iterations, forward and forward+backward, "
+                                   "with each implementation in one run, and prints medians, speed-ups and peak memory.")
+    b.add_argument("--height", type=_positive, default=640, help="image height in pixels (default 640)")
+    b.add_argument("--width", type=_positive, default=960, help="image width in pixels (default 960)")
+    b.add_argument("--batch", type=_positive, default=1, help="batch size (default 1)")
+    b.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    b.add_argument("--workloads", type=_csv(tuple(WORKLOADS), "workload"), default=list(WORKLOADS),
+                   help=f"comma-separated, from {', '.join(WORKLOADS)} (default all)")
+    impls = tuple(n for n in BACKENDS if n != "reference") + ("reference", "compiled")
+    b.add_argument("--impls", type=_csv(impls, "implementation"), default=None,
+                   help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, compiled)")
+    b.add_argument("--modes", type=_csv(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)")
+    b.add_argument("--no-compile", action="store_true", help="skip torch.compile of the reference (its compilation takes minutes on 2 cores)")
+    b.add_argument("--repeat", type=_positive, default=10, help="timed runs per measurement; the median is reported (default 10)")
+    b.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
+    b.add_argument("--threads", type=_positive, default=None, help="torch.set_num_threads before measuring")
+    b.add_argument("--json", metavar="FILE", help="also write the measurements as JSON")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    sub.add_parser("backends", help="list the backends and why any cannot run here")
+    return parser
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import torch
+
+    from .backends import select_backend
+    from .bench import format_table, machine_description, run_comparison, to_dicts
+
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as exc:
+        raise SystemExit(f"sspn-ops bench: invalid --device {args.device!r}: {exc}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"sspn-ops bench: --device {args.device} asked for, but torch sees no CUDA device")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    impls = args.impls or [select_backend(None, device).name, "reference", "compiled"]
+    impls = list(dict.fromkeys(impls))
+    if args.no_compile:
+        impls = [i for i in impls if i != "compiled"]
+    for name in impls:
+        if name not in ("reference", "compiled"):
+            try:
+                select_backend(name, device)
+            except ValueError as exc:
+                raise SystemExit(f"sspn-ops bench: {exc}")
+    results = run_comparison(workloads=args.workloads, impls=impls, modes=args.modes, batch=args.batch,
+                             height=args.height, width=args.width, device=args.device, repeat=args.repeat,
+                             warmup=args.warmup, progress=not args.quiet)
+    title = (f"B={args.batch} {args.width}x{args.height} fp32 on {machine_description(device)}\n"
+             f"(median of {args.repeat} runs; the eager reference gets a third as many)")
+    print(format_table(results, title))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"title": title, "results": to_dicts(results)}, f, indent=2)
+    return 0
+
+
+def _backends() -> int:
+    from .backends import available_backends
+
+    for status in available_backends().values():
+        print(status)
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "bench":
+        return _bench(args)
+    return _backends()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

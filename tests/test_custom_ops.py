@@ -1,0 +1,85 @@
+"""torch.library integration: opcheck, fake kernels, torch.compile without graph breaks."""
+import pytest
+import torch
+
+from propagate_cases import Case, call, make_inputs, tensors
+from sspn_ops import dilated_propagate, reference
+
+OPCHECK_CASES = [
+    Case(height=6, width=5, iterations=2),
+    Case(height=6, width=5, iterations=3, centre_given=True, center="initial", padding="replicate", inject="before"),
+    Case(kernel_size=5, dilation=2, height=7, width=6, iterations=2, confidence=False, sparse=False),
+    Case(height=5, width=5, iterations=0),
+]
+
+
+def _op_args(case, inputs, save_states):
+    o = case.options()
+    return (inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"],
+            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], save_states)
+
+
+@pytest.mark.parametrize("case", OPCHECK_CASES, ids=lambda c: c.id)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_opcheck_forward_op(case, dtype):
+    for save in (False, True):
+        inputs = make_inputs(case, dtype=dtype, requires_grad=True)
+        torch.library.opcheck(torch.ops.sspn_ops.dilated_propagate_cpu.default, _op_args(case, inputs, save))
+
+
+@pytest.mark.parametrize("case", OPCHECK_CASES[:2], ids=lambda c: c.id)
+def test_opcheck_backward_op(case):
+    inputs = make_inputs(case)
+    _, states = torch.ops.sspn_ops.dilated_propagate_cpu(*_op_args(case, inputs, True))
+    grad = torch.randn_like(inputs["x"])
+    o = case.options()
+    args = (grad, inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"], states,
+            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"])
+    torch.library.opcheck(torch.ops.sspn_ops.dilated_propagate_cpu_backward.default, args, test_utils=("test_schema", "test_faketensor"))
+
+
+def test_backward_recomputes_states_when_forward_did_not_save():
+    case = OPCHECK_CASES[1]
+    inputs = make_inputs(case, requires_grad=True)
+    out, states = torch.ops.sspn_ops.dilated_propagate_cpu(*_op_args(case, inputs, False))
+    assert states.numel() == 0
+    g = torch.randn_like(out)
+    got = torch.autograd.grad(out, tensors(inputs), g)
+    want = torch.autograd.grad(call(reference.dilated_propagate, inputs, case), tensors(inputs), g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+def test_no_grad_saves_no_states():
+    case = OPCHECK_CASES[0]
+    inputs = make_inputs(case, requires_grad=True)
+    with torch.no_grad():
+        out = call(dilated_propagate, inputs, case, backend="cpu")
+    assert out.grad_fn is None and not out.requires_grad
+
+
+def test_torch_compile_fullgraph_forward_and_backward():
+    case = Case(height=12, width=10, iterations=4, channels=2)
+    inputs = make_inputs(case, dtype=torch.float32, requires_grad=True)
+
+    def f(x, a, q, s, w):
+        y = dilated_propagate(x * 2.0, a, confidence=q, sparse=s, sparse_weight=w, **case.options())
+        return (y * y).sum()
+
+    compiled = torch.compile(f, fullgraph=True, backend="aot_eager")
+    args = tuple(tensors(inputs))
+    got = torch.autograd.grad(compiled(*args), args)
+    want = torch.autograd.grad(f(*args), args)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_torch_compile_inductor_matches_eager():
+    case = Case(height=16, width=12, iterations=3, kernel_size=5, dilation=2)
+    inputs = make_inputs(case, dtype=torch.float32)
+
+    def f(x, a, q, s, w):
+        return torch.relu(dilated_propagate(x, a, confidence=q, sparse=s, sparse_weight=w, **case.options())) + 1
+
+    args = tuple(tensors(inputs))
+    torch.testing.assert_close(torch.compile(f, fullgraph=True)(*args), f(*args))
