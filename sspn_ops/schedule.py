@@ -22,14 +22,28 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
     """Pools sparse input (B,C,H,W) and its weight (B,1,H,W) to ``size`` = (h, w).
 
     Each coarse cell takes the mean of the valid (weight > 0) samples it covers, and the weight
-    the mean of their weights, so that no keypoint is lost and no empty cell is invented.
-    Cells follow ``adaptive_avg_pool2d``, so any size works, not only exact divisors.
+    the mean of their weights, so that no keypoint is lost and no empty cell is invented. Fine
+    pixel (r, c) belongs to cell (r*h // H, c*w // W): the cells tile the image without
+    overlap for any size, not only exact divisors (adaptive pooling would count a sample on a
+    cell boundary twice).
     """
-    valid = (weight > 0).to(sparse.dtype)
-    count = F.adaptive_avg_pool2d(valid, size)
+    B, C, H, W = sparse.shape
+    h, w = size
+    dev = sparse.device
+    rows = torch.arange(H, device=dev) * h // H
+    cols = torch.arange(W, device=dev) * w // W
+    cell = (rows[:, None] * w + cols[None, :]).reshape(1, 1, H * W)
+    valid = (weight > 0).to(sparse.dtype).reshape(B, 1, H * W)
+
+    def cell_sum(t: Tensor) -> Tensor:
+        flat = t.reshape(t.shape[0], t.shape[1], H * W)
+        out = flat.new_zeros(t.shape[0], t.shape[1], h * w)
+        return out.scatter_add(2, cell.expand_as(flat), flat)
+
+    count = cell_sum(valid)
     safe = torch.where(count > 0, count, torch.ones_like(count))
-    pooled = F.adaptive_avg_pool2d(sparse * valid, size) / safe
-    pooled_weight = F.adaptive_avg_pool2d(weight * valid, size) / safe
+    pooled = (cell_sum(sparse.reshape(B, C, H * W) * valid) / safe).reshape(B, C, h, w)
+    pooled_weight = (cell_sum(weight.reshape(B, 1, H * W) * valid) / safe).reshape(B, 1, h, w)
     return pooled, pooled_weight
 
 
