@@ -60,6 +60,8 @@ struct Geometry {
   }
 };
 
+constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
+
 inline int64_t clamp_index(int64_t v, int64_t n) { return v < 0 ? 0 : (v >= n ? n - 1 : v); }
 
 // Columns [lo, hi) are those whose neighbour col+dx lies inside [0, W).
@@ -305,7 +307,6 @@ void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int
   const T* aff = buf.affinity + b * g.K * P;
   const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
   // Neighbours whose row is usable (inside, or clamped with replicate padding).
-  constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
   const T* an[kMaxNb];
   const T* qn[kMaxNb];
   const T* sn[kMaxNb];
@@ -555,8 +556,7 @@ inline __attribute__((always_inline)) void backward_gather_row(
         for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - w[col]) * gi[col];
       }
     }
-    constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
-    const T* ap[kMaxNb];
+      const T* ap[kMaxNb];
     const T* hp[kMaxNb];
     int64_t ri_of[kMaxNb];
     int u_of[kMaxNb];
@@ -652,6 +652,80 @@ inline __attribute__((always_inline)) void backward_gather_row(
 //   G_n(i) = sum_t sum_ch h_t(i) S_t(nb_n(i)),   G_c(i) = sum_t sum_ch h_t(i) Y_t(i),
 // and grad_sparse, grad_sparse_weight (recomputing x'_t from S_t), the initial-centre and
 // pre-blend terms of grad_x; then writes grad_affinity and, for grad_confidence, E_n.
+constexpr int kMaxBlockChannels = 4;
+
+template <typename T>
+struct BlockArgs {
+  const Geometry& g;
+  const PropagateConfig& cfg;
+  const BackwardBuffers<T>& buf;
+  const T* const* gS;
+  int64_t b, r;
+  int nb;
+  const int* act_n;      // neighbour index of each usable neighbour
+  const int64_t* soff;   // offset of its row (clamped) plus dx within a plane
+  const T* wn;           // NB rows of w_n
+  const T* wc;           // w_c row
+  T *G, *gsr, *gw, *gx0; // scratch rows the block results go to
+};
+
+// Sums over all steps for columns [c0, c1) in blocks of one vector; returns the first column
+// it did not do (the tail is left to the generic path).
+template <typename T>
+inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0,
+                                                               int64_t c1) {
+  using V = typename Vec64<T>::type;
+  constexpr int L = Vec64<T>::lanes;
+  const Geometry& g = A.g;
+  const int64_t W = g.W, C = g.C, P = g.P, n_all = g.B * C * P;
+  const int NB = g.neighbours, T_ = g.iterations;
+  const int64_t row0 = A.b * C * P + A.r * W;  // offset of (b, ch=0, r, 0)
+  const T* swb = g.sparse ? A.buf.sparse_weight + A.b * P + A.r * W : nullptr;
+  int64_t col = c0;
+  for (; col + L <= c1; col += L) {
+    V Gv[kMaxNb], wv[kMaxNb];
+    for (int i = 0; i < A.nb; ++i) {
+      Gv[i] = V{};
+      wv[i] = load<V>(A.wn + A.act_n[i] * W + col);
+    }
+    V Gc = {}, gw = {}, gs[kMaxBlockChannels] = {}, g0[kMaxBlockChannels] = {};
+    const V wc = load<V>(A.wc + col);
+    const V sw = swb ? load<V>(swb + col) : V{};
+    const V one = V{} + T(1);
+    for (int t = 0; t < T_; ++t) {
+      const bool blend = g.blends(t, A.cfg.inject);
+      const T* St = A.buf.states + t * n_all;
+      for (int64_t ch = 0; ch < C; ++ch) {
+        const int64_t o = row0 + ch * P + col;
+        const V gv = load<V>(A.gS[t + 1] + o);
+        const V h = blend ? (one - sw) * gv : gv;
+        const T* Sp = St + A.b * C * P + ch * P;
+        const V y = g.current ? load<V>(St + o) : load<V>(A.buf.x + o);
+        V xp = wc * y;
+        for (int i = 0; i < A.nb; ++i) {
+          const V sv = load<V>(Sp + A.soff[i] + col);
+          Gv[i] += h * sv;
+          xp += wv[i] * sv;
+        }
+        Gc += h * y;
+        if (blend) {
+          gs[ch] += sw * gv;
+          gw += (load<V>(A.buf.sparse + o) - xp) * gv;
+        }
+        if (!g.current) g0[ch] += wc * h;
+      }
+    }
+    for (int i = 0; i < A.nb; ++i) store(A.G + A.act_n[i] * W + col, Gv[i]);
+    store(A.G + NB * W + col, Gc);
+    store(A.gw + col, gw);
+    for (int64_t ch = 0; ch < C; ++ch) {
+      store(A.gsr + ch * W + col, gs[ch]);
+      store(A.gx0 + ch * W + col, g0[ch]);
+    }
+  }
+  return col;
+}
+
 template <typename T>
 inline __attribute__((always_inline)) void accumulate_rows(
     const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<T>& buf,
@@ -679,58 +753,76 @@ inline __attribute__((always_inline)) void accumulate_rows(
     std::fill(gx0, gx0 + C * W, T(0));
     std::fill(gw, gw + W, T(0));
     std::fill(gsr, gsr + C * W, T(0));
-    for (int t = 0; t < T_; ++t) {
-      const bool blend = g.blends(t, cfg.inject);
-      const T* S = buf.states + t * n_all + b * C * P;
-      for (int64_t ch = 0; ch < C; ++ch) {
-        const int64_t o = (b * C + ch) * P + r * W;
-        const T* gi = gS[t + 1] + o;
-        if (blend) {
-          for (int64_t col = 0; col < W; ++col) h[col] = (T(1) - swb[col]) * gi[col];
-        } else {
-          std::copy(gi, gi + W, h);
-        }
-        const T* y = g.current ? S + ch * P + r * W : buf.x + o;
-        for (int64_t col = 0; col < W; ++col) xp[col] = wc[col] * y[col];
-        for (int n = 0; n < NB; ++n) {
-          const int64_t rr = r + g.dy[n];
-          if ((rr < 0 || rr >= H) && g.zeros) continue;
-          const T* srow = S + ch * P + clamp_index(rr, H) * W;
-          const int dx = g.dx[n];
-          int64_t lo, hi;
-          inside_columns(W, dx, lo, hi);
-          const T* w = wn + n * W;
-          T* Gn = G + n * W;
-          if (g.zeros) {
-            for (int64_t col = lo; col < hi; ++col) {
-              const T s = srow[col + dx];
-              Gn[col] += h[col] * s;
-              xp[col] += w[col] * s;
-            }
-          } else {
-            for (int64_t col = 0; col < W; ++col) v[col] = srow[clamp_index(col + dx, W)];
-            for (int64_t col = 0; col < W; ++col) {
-              Gn[col] += h[col] * v[col];
-              xp[col] += w[col] * v[col];
+    // Columns [cb, ce), one step and channel at a time through rows of scratch: used for the
+    // edge columns, where neighbours fall outside, and for whatever the block path leaves.
+    auto generic = [&](int64_t cb, int64_t ce) {
+      if (cb >= ce) return;
+      for (int t = 0; t < T_; ++t) {
+        const bool blend = g.blends(t, cfg.inject);
+        const T* S = buf.states + t * n_all + b * C * P;
+        for (int64_t ch = 0; ch < C; ++ch) {
+          const int64_t o = (b * C + ch) * P + r * W;
+          const T* gi = gS[t + 1] + o;
+          for (int64_t col = cb; col < ce; ++col) h[col] = blend ? (T(1) - swb[col]) * gi[col] : gi[col];
+          const T* y = g.current ? S + ch * P + r * W : buf.x + o;
+          for (int64_t col = cb; col < ce; ++col) xp[col] = wc[col] * y[col];
+          for (int n = 0; n < NB; ++n) {
+            const int64_t rr = r + g.dy[n];
+            if ((rr < 0 || rr >= H) && g.zeros) continue;
+            const T* srow = S + ch * P + clamp_index(rr, H) * W;
+            const int dx = g.dx[n];
+            const T* w = wn + n * W;
+            T* Gn = G + n * W;
+            for (int64_t col = cb; col < ce; ++col) {
+              const int64_t cc = col + dx;
+              if ((cc < 0 || cc >= W) && g.zeros) continue;
+              const T sv = srow[clamp_index(cc, W)];
+              Gn[col] += h[col] * sv;
+              xp[col] += w[col] * sv;
             }
           }
-        }
-        T* Gc = G + NB * W;
-        for (int64_t col = 0; col < W; ++col) Gc[col] += h[col] * y[col];
-        if (blend) {
-          const T* s = buf.sparse + o;
-          T* gs = gsr + ch * W;
-          for (int64_t col = 0; col < W; ++col) {
-            gs[col] += swb[col] * gi[col];
-            gw[col] += (s[col] - xp[col]) * gi[col];
+          T* Gc = G + NB * W;
+          for (int64_t col = cb; col < ce; ++col) Gc[col] += h[col] * y[col];
+          if (blend) {
+            const T* sp = buf.sparse + o;
+            T* gs = gsr + ch * W;
+            for (int64_t col = cb; col < ce; ++col) {
+              gs[col] += swb[col] * gi[col];
+              gw[col] += (sp[col] - xp[col]) * gi[col];
+            }
           }
-        }
-        if (!g.current) {
-          T* g0 = gx0 + ch * W;
-          for (int64_t col = 0; col < W; ++col) g0[col] += wc[col] * h[col];
+          if (!g.current) {
+            T* g0 = gx0 + ch * W;
+            for (int64_t col = cb; col < ce; ++col) g0[col] += wc[col] * h[col];
+          }
         }
       }
+    };
+    // Interior columns: every usable neighbour lies inside the row. The block path keeps a
+    // block's sums over all steps in registers (G_n, G_c, ...), reading each state once.
+    int act_n[kMaxNb];
+    int64_t soff[kMaxNb];
+    int nb = 0;
+    int64_t lo_all = 0, hi_all = W;
+    for (int n = 0; n < NB; ++n) {
+      const int64_t rr = r + g.dy[n];
+      if ((rr < 0 || rr >= H) && g.zeros) continue;
+      int64_t lo, hi;
+      inside_columns(W, g.dx[n], lo, hi);
+      lo_all = std::max(lo_all, lo);
+      hi_all = std::min(hi_all, hi);
+      act_n[nb] = n;
+      soff[nb] = clamp_index(rr, H) * W + g.dx[n];
+      ++nb;
     }
+    if (hi_all < lo_all) hi_all = lo_all;
+    int64_t done_to = lo_all;
+    if (C <= kMaxBlockChannels) {
+      BlockArgs<T> ba{g, cfg, buf, gS, b, r, nb, act_n, soff, wn, wc, G, gsr, gw, gx0};
+      done_to = accumulate_blocks(ba, lo_all, hi_all);
+    }
+    generic(0, lo_all);
+    generic(done_to, W);
     // grad_x from dL/dS_0 (already in grad_x): through S_0 = blend(x), plus the centre terms.
     const bool pre_blend = g.sparse && cfg.inject == Inject::Before;
     for (int64_t ch = 0; ch < C; ++ch) {
@@ -880,16 +972,16 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   const Geometry g(cfg);
   const int64_t n = g.B * g.C * g.P, rows = g.B * g.H;
   if (g.B * g.P == 0) return;
-  std::fill(buf.grad_affinity, buf.grad_affinity + g.B * g.K * g.P, T(0));
-  if (buf.grad_confidence) std::fill(buf.grad_confidence, buf.grad_confidence + g.B * g.P, T(0));
-  if (g.sparse) {
-    std::fill(buf.grad_sparse, buf.grad_sparse + n, T(0));
-    std::fill(buf.grad_sparse_weight, buf.grad_sparse_weight + g.B * g.P, T(0));
-  }
-  if (n == 0) return;
   const int T_ = g.iterations;
-  if (T_ == 0) {
-    std::memcpy(buf.grad_x, buf.grad_out, sizeof(T) * n);
+  if (n == 0 || T_ == 0) {
+    // Nothing propagates: the weights and the sparse input have no influence.
+    std::fill(buf.grad_affinity, buf.grad_affinity + g.B * g.K * g.P, T(0));
+    if (buf.grad_confidence) std::fill(buf.grad_confidence, buf.grad_confidence + g.B * g.P, T(0));
+    if (g.sparse) {
+      std::fill(buf.grad_sparse, buf.grad_sparse + n, T(0));
+      std::fill(buf.grad_sparse_weight, buf.grad_sparse_weight + g.B * g.P, T(0));
+    }
+    if (n > 0) std::memcpy(buf.grad_x, buf.grad_out, sizeof(T) * n);
     return;
   }
   // dL/dS_t for t = 1..T-1 is kept (T-1 planes, like the states) for the final pass.

@@ -58,7 +58,7 @@ def _propagate_fn(impl: str) -> Callable:
     return partial(dilated_propagate, backend=impl)
 
 
-def _runner(workload: Workload, impl: str) -> Callable[[dict], torch.Tensor]:
+def make_runner(workload: Workload, impl: str) -> Callable[[dict], torch.Tensor]:
     prop = _propagate_fn(impl)
 
     def run(inputs: dict) -> torch.Tensor:
@@ -74,7 +74,7 @@ def _sync(device: torch.device) -> None:
 
 def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
     """Times one implementation of one workload in one mode; memory from one extra run."""
-    run = _runner(workload, impl)
+    run = make_runner(workload, impl)
     params = trainable_tensors(inputs)
 
     def once() -> None:
