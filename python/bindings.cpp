@@ -225,6 +225,24 @@ PYBIND11_MODULE(_C, m) {
       py::arg("num_threads"), "Backward of forward(); writes every grad_* buffer.");
   m.def("threading_backend", &sspn::threading_backend,
         "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
+  m.def(
+      "empty",
+      [](const std::vector<py::ssize_t>& shape, const py::dtype& dtype) {
+        // An uninitialised C-contiguous array whose memory comes from, and returns to, the
+        // workspace cache: torch.from_numpy over it avoids fresh pages (and their faults) for
+        // outputs and saved states on every call.
+        py::ssize_t count = 1;
+        for (py::ssize_t d : shape) {
+          if (d < 0) throw py::value_error("shape must be non-negative");
+          count *= d;
+        }
+        if (!dtype.is(py::dtype::of<float>()) && !dtype.is(py::dtype::of<double>()))
+          throw py::type_error("dtype must be float32 or float64");
+        auto* ws = new sspn::Workspace(static_cast<size_t>(count) * dtype.itemsize());
+        py::capsule owner(ws, [](void* p) { delete static_cast<sspn::Workspace*>(p); });
+        return py::array(dtype, shape, ws->data(), owner);
+      },
+      py::arg("shape"), py::arg("dtype"), "Uninitialised array backed by the workspace cache.");
   m.def("workspace_cached_bytes", &sspn::Workspace::cached_bytes,
         "Bytes of scratch memory the kernels keep cached between calls.");
   m.def("release_workspace", &sspn::Workspace::release_cached,

@@ -31,6 +31,11 @@ def _empty() -> Tensor:
     return torch.empty(0)
 
 
+def _new(shape, like: Tensor) -> Tensor:
+    """Uninitialised CPU tensor backed by the kernels' workspace cache (no fresh pages)."""
+    return torch.from_numpy(_C.empty(list(shape), like.detach().numpy().dtype))
+
+
 @torch.library.custom_op("sspn_ops::dilated_propagate_cpu", mutates_args=(), device_types="cpu")
 def propagate_cpu(
     x: Tensor,
@@ -52,7 +57,8 @@ def propagate_cpu(
     x, affinity = x.contiguous(), affinity.contiguous()
     confidence, sparse, sparse_weight = (t.contiguous() if t is not None else None for t in (confidence, sparse, sparse_weight))
     out = torch.empty_like(x, memory_format=torch.contiguous_format)
-    states = x.new_empty((iterations, *x.shape)) if save_states else x.new_empty(0)
+    # The saved states never reach the user: they can live in the workspace cache.
+    states = _new((iterations, *x.shape), x) if save_states else x.new_empty(0)
     _C.forward(
         _np(x), _np(affinity), _np(confidence), _np(sparse), _np(sparse_weight), _np(out),
         _np(states) if save_states else None, kernel_size, dilation, iterations, center, padding,
