@@ -1,0 +1,99 @@
+"""Registers one backend's kernels as a pair of ``torch.library`` custom ops.
+
+Every backend has the same two ops, ``sspn_ops::dilated_propagate_<name>`` and its
+``_backward``, with the same schemas, fake kernels and autograd wiring; a backend supplies only
+the two implementations:
+
+    forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations,
+            center, padding, inject, save_states) -> (out (B,C,H,W), states (iterations,B,C,H,W) or (0,))
+    backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, ...,
+             inject) -> (grad_x, grad_affinity, grad_confidence, grad_sparse, grad_sparse_weight),
+             absent inputs' gradients as empty (0,) tensors.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor
+
+NATIVE_DTYPES = (torch.float32, torch.float64)
+
+
+@dataclass(frozen=True)
+class PropagateOps:
+    forward: object  # the registered custom ops
+    backward: object
+
+    def run(self, x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
+            sparse_weight: Optional[Tensor], *, kernel_size: int, dilation: int, iterations: int, center: str,
+            padding: str, inject: str) -> Tensor:
+        """Backend entry point: half precision is computed in float32 and cast back; states are
+        saved only when a gradient will be asked for."""
+        dtype = x.dtype
+        work = dtype if dtype in NATIVE_DTYPES else torch.float32
+        tensors = [t if t is None else t.to(work) for t in (x, affinity, confidence, sparse, sparse_weight)]
+        needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+        out, _ = self.forward(*tensors, kernel_size, dilation, iterations, center, padding, inject, needs_grad)
+        return out if work == dtype else out.to(dtype)
+
+
+def register_propagate_ops(name: str, forward_impl: Callable, backward_impl: Callable, device_types=None) -> PropagateOps:
+    """Registers the forward/backward pair for backend `name` and returns them."""
+
+    @torch.library.custom_op(f"sspn_ops::dilated_propagate_{name}", mutates_args=(), device_types=device_types)
+    def forward(x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
+                sparse_weight: Optional[Tensor], kernel_size: int, dilation: int, iterations: int, center: str,
+                padding: str, inject: str, save_states: bool) -> tuple[Tensor, Tensor]:
+        return forward_impl(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations,
+                            center, padding, inject, save_states)
+
+    @forward.register_fake
+    def _(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject, save_states):
+        out = x.new_empty(x.shape)
+        states = x.new_empty((iterations, *x.shape)) if save_states else x.new_empty(0)
+        return out, states
+
+    @torch.library.custom_op(f"sspn_ops::dilated_propagate_{name}_backward", mutates_args=(), device_types=device_types)
+    def backward(grad_out: Tensor, x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
+                 sparse_weight: Optional[Tensor], states: Tensor, kernel_size: int, dilation: int, iterations: int,
+                 center: str, padding: str, inject: str) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        if states.numel() == 0 and iterations > 0 and x.numel() > 0:
+            # The forward ran without saving (under no_grad, or the op called directly): recompute.
+            _, states = forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations,
+                                center, padding, inject, True)
+        return backward_impl(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size,
+                             dilation, iterations, center, padding, inject)
+
+    @backward.register_fake
+    def _(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject):
+        def like(t):
+            return t.new_empty(t.shape) if t is not None else x.new_empty(0)
+
+        return like(x), like(affinity), like(confidence), like(sparse), like(sparse_weight)
+
+    def setup_context(ctx, inputs, output):
+        x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject, _ = inputs
+        _, states = output
+        ctx.save_for_backward(x, affinity, confidence, sparse, sparse_weight, states)
+        ctx.options = (kernel_size, dilation, iterations, center, padding, inject)
+        ctx.mark_non_differentiable(states)
+
+    def autograd_backward(ctx, grad_out, _grad_states):
+        x, affinity, confidence, sparse, sparse_weight, states = ctx.saved_tensors
+        gx, ga, gq, gs, gsw = backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, *ctx.options)
+        return (gx, ga, gq if confidence is not None else None, gs if sparse is not None else None,
+                gsw if sparse_weight is not None else None, None, None, None, None, None, None, None)
+
+    torch.library.register_autograd(f"sspn_ops::dilated_propagate_{name}", autograd_backward, setup_context=setup_context)
+    return PropagateOps(forward, backward)
+
+
+def empty_like_or_none(t: Optional[Tensor]) -> Optional[Tensor]:
+    return None if t is None else torch.empty_like(t, memory_format=torch.contiguous_format)
+
+
+def or_empty(t: Optional[Tensor], like: Tensor) -> Tensor:
+    """The tensor, or an empty (0,) tensor of like's dtype and device for an absent gradient."""
+    return t if t is not None else like.new_empty(0)
