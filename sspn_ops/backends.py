@@ -11,7 +11,7 @@ from typing import Callable, Optional
 
 import torch
 
-from . import cpu_backend, reference
+from . import cpu_backend, reference, warp_backend
 
 
 @dataclass(frozen=True)
@@ -50,10 +50,12 @@ def _reference_run(x, affinity, confidence, sparse, sparse_weight, **options):
 BACKENDS: dict[str, Backend] = {
     "reference": Backend("reference", (), _reference_run, None),
     "cpu": Backend("cpu", ("cpu",), cpu_backend.run, cpu_backend.IMPORT_ERROR),
+    # Warp's CPU device is serial: it runs there for tests, but is never chosen for CPU tensors.
+    "warp": Backend("warp", ("cuda", "cpu"), warp_backend.run, warp_backend.IMPORT_ERROR),
 }
 
 # Fastest first, per device type.
-PREFERENCE: dict[str, tuple[str, ...]] = {"cpu": ("cpu", "reference")}
+PREFERENCE: dict[str, tuple[str, ...]] = {"cpu": ("cpu", "reference"), "cuda": ("warp", "reference")}
 
 
 def register_backend(backend: Backend, prefer_for: tuple[str, ...] = ()) -> None:

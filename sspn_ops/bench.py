@@ -39,7 +39,7 @@ class Measurement:
 def machine_description(device: torch.device) -> str:
     """The machine a table was measured on: CPU model and threads, or the GPU's name."""
     if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"
+        return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}, warp {_warp_version()}"
     model = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -50,6 +50,15 @@ def machine_description(device: torch.device) -> str:
     except OSError:
         pass
     return f"{model}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+
+
+def _warp_version() -> str:
+    try:
+        import warp
+
+        return warp.__version__
+    except ImportError:
+        return "not installed"
 
 
 def _propagate_fn(impl: str) -> Callable:
@@ -72,9 +81,28 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _captured(once: Callable[[], None], device: torch.device) -> Callable[[], None]:
+    """`once` captured into a CUDA graph (after two warm-up runs on a side stream); replays it."""
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        once()
+        once()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=stream):
+            once()
+    torch.cuda.current_stream(device).wait_stream(stream)
+    return graph.replay
+
+
 def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
-    """Times one implementation of one workload in one mode; memory from one extra run."""
-    run = make_runner(workload, impl)
+    """Times one implementation of one workload in one mode; memory from one extra run.
+
+    ``impl`` may end in "+graph" (CUDA only): the whole workload is captured once into a CUDA
+    graph and replays are timed, which removes the per-launch host cost.
+    """
+    graphed = impl.endswith("+graph")
+    run = make_runner(workload, impl[: -len("+graph")] if graphed else impl)
     params = trainable_tensors(inputs)
 
     def once() -> None:
@@ -85,6 +113,10 @@ def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: i
             out = run(inputs)
             torch.autograd.grad(out, params, torch.ones_like(out))
 
+    if graphed:
+        if device.type != "cuda":
+            raise ValueError(f"{impl!r} needs a CUDA device, got {device}")
+        once = _captured(once, device)
     for _ in range(warmup):
         once()
     _sync(device)
@@ -124,7 +156,7 @@ def run_comparison(
         wl = WORKLOADS[w]
         inputs = wl.make_inputs(batch, height, width, device=dev, requires_grad=(m != "forward"))
         # The eager reference is slow and its ratio is stable: fewer repeats keep the run short.
-        reps = max(1, repeat // 3) if i == "reference" else repeat
+        reps = max(1, repeat // 3) if i == "reference" and dev.type == "cpu" else repeat
         results.append(measure(wl, i, m, inputs, repeat=reps, warmup=warmup, device=dev))
     return results
 

@@ -47,8 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workloads", type=_csv(tuple(WORKLOADS), "workload"), default=list(WORKLOADS),
                    help=f"comma-separated, from {', '.join(WORKLOADS)} (default all)")
     impls = tuple(n for n in BACKENDS if n != "reference") + ("reference", "compiled")
+    impls = impls + tuple(f"{i}+graph" for i in impls)
     b.add_argument("--impls", type=_csv(impls, "implementation"), default=None,
-                   help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, compiled)")
+                   help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, "
+                        "compiled; on CUDA also each of them captured whole in a CUDA graph, '+graph')")
     b.add_argument("--modes", type=_csv(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)")
     b.add_argument("--no-compile", action="store_true", help="skip torch.compile of the reference (its compilation takes minutes on 2 cores)")
     b.add_argument("--repeat", type=_positive, default=10, help="timed runs per measurement; the median is reported (default 10)")
@@ -76,13 +78,18 @@ def _bench(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     impls = args.impls or [select_backend(None, device).name, "reference", "compiled"]
+    if not args.impls and device.type == "cuda":
+        impls = impls + [f"{i}+graph" for i in impls]
     impls = list(dict.fromkeys(impls))
     if args.no_compile:
-        impls = [i for i in impls if i != "compiled"]
+        impls = [i for i in impls if not i.startswith("compiled")]
     for name in impls:
-        if name not in ("reference", "compiled"):
+        base = name[: -len("+graph")] if name.endswith("+graph") else name
+        if name.endswith("+graph") and device.type != "cuda":
+            raise SystemExit(f"sspn-ops bench: {name} needs --device cuda")
+        if base not in ("reference", "compiled"):
             try:
-                select_backend(name, device)
+                select_backend(base, device)
             except ValueError as exc:
                 raise SystemExit(f"sspn-ops bench: {exc}")
     results = run_comparison(workloads=args.workloads, impls=impls, modes=args.modes, batch=args.batch,

@@ -50,7 +50,7 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
 def kernels(dtype) -> dict:
     """The kernels for one float type (wp.float32 or wp.float64), built once."""
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def blend(x: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
               out: wp.array4d(dtype=dtype)):
         b, r, col = wp.tid()
@@ -58,7 +58,7 @@ def kernels(dtype) -> dict:
         for ch in range(x.shape[1]):
             out[b, ch, r, col] = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * x[b, ch, r, col]
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def forward_step(S: wp.array4d(dtype=dtype), x0: wp.array4d(dtype=dtype), aff: wp.array4d(dtype=dtype),
                      conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
                      out: wp.array4d(dtype=dtype), k: int, d: int, derived: int, current: int, zeros: int,
@@ -101,7 +101,7 @@ def kernels(dtype) -> dict:
                 v = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * v
             out[b, ch, r, col] = v
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def centre_weight(aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), wc_out: wp.array4d(dtype=dtype),
                       k: int, d: int, derived: int, zeros: int, has_conf: int):
         b, r, col = wp.tid()
@@ -124,7 +124,7 @@ def kernels(dtype) -> dict:
                 wsum += a * conf[b, 0, clampi(rr, H), clampi(cc, W)]
         wc_out[b, 0, r, col] = dtype(1.0) - wsum
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def backward_step(gin: wp.array4d(dtype=dtype), gin_slot: int, wcp: wp.array4d(dtype=dtype),
                       aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
                       gout: wp.array4d(dtype=dtype), gout_slot: int, k: int, d: int, derived: int, current: int,
@@ -163,7 +163,7 @@ def kernels(dtype) -> dict:
                 v += wcp[b, 0, r, col] * h
             gout[gout_slot * B + b, ch, r, col] = v
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def accumulate(states: wp.array4d(dtype=dtype), hist: wp.array4d(dtype=dtype), x: wp.array4d(dtype=dtype),
                    aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
                    sw: wp.array4d(dtype=dtype), wcp: wp.array4d(dtype=dtype), grad_x: wp.array4d(dtype=dtype),
@@ -276,7 +276,7 @@ def kernels(dtype) -> dict:
         if has_sparse != 0:
             grad_sw[b, 0, r, col] = gw
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def confidence_grad(aff: wp.array4d(dtype=dtype), E: wp.array4d(dtype=dtype), grad_conf: wp.array4d(dtype=dtype),
                         k: int, d: int, derived: int, zeros: int):
         b, r, col = wp.tid()

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from propagate_cases import Case, call, make_inputs, tensors
+from propagate_cases import Case, call, fast_backends, make_inputs, tensors
 from sspn_ops import dilated_propagate, reference
 
 OPCHECK_CASES = [
@@ -19,29 +19,39 @@ def _op_args(case, inputs, save_states):
             o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], save_states)
 
 
+BACKENDS = fast_backends("cpu")
+
+
+def _op(backend, suffix=""):
+    return getattr(torch.ops.sspn_ops, f"dilated_propagate_{backend}{suffix}")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", OPCHECK_CASES, ids=lambda c: c.id)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_opcheck_forward_op(case, dtype):
+def test_opcheck_forward_op(backend, case, dtype):
     for save in (False, True):
         inputs = make_inputs(case, dtype=dtype, requires_grad=True)
-        torch.library.opcheck(torch.ops.sspn_ops.dilated_propagate_cpu.default, _op_args(case, inputs, save))
+        torch.library.opcheck(_op(backend).default, _op_args(case, inputs, save))
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", OPCHECK_CASES[:2], ids=lambda c: c.id)
-def test_opcheck_backward_op(case):
+def test_opcheck_backward_op(backend, case):
     inputs = make_inputs(case)
-    _, states = torch.ops.sspn_ops.dilated_propagate_cpu(*_op_args(case, inputs, True))
+    _, states = _op(backend)(*_op_args(case, inputs, True))
     grad = torch.randn_like(inputs["x"])
     o = case.options()
     args = (grad, inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"], states,
             o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"])
-    torch.library.opcheck(torch.ops.sspn_ops.dilated_propagate_cpu_backward.default, args, test_utils=("test_schema", "test_faketensor"))
+    torch.library.opcheck(_op(backend, "_backward").default, args, test_utils=("test_schema", "test_faketensor"))
 
 
-def test_backward_recomputes_states_when_forward_did_not_save():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_backward_recomputes_states_when_forward_did_not_save(backend):
     case = OPCHECK_CASES[1]
     inputs = make_inputs(case, requires_grad=True)
-    out, states = torch.ops.sspn_ops.dilated_propagate_cpu(*_op_args(case, inputs, False))
+    out, states = _op(backend)(*_op_args(case, inputs, False))
     assert states.numel() == 0
     g = torch.randn_like(out)
     got = torch.autograd.grad(out, tensors(inputs), g)
@@ -58,12 +68,13 @@ def test_no_grad_saves_no_states():
     assert out.grad_fn is None and not out.requires_grad
 
 
-def test_torch_compile_fullgraph_forward_and_backward():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_torch_compile_fullgraph_forward_and_backward(backend):
     case = Case(height=12, width=10, iterations=4, channels=2)
     inputs = make_inputs(case, dtype=torch.float32, requires_grad=True)
 
     def f(x, a, q, s, w):
-        y = dilated_propagate(x * 2.0, a, confidence=q, sparse=s, sparse_weight=w, **case.options())
+        y = dilated_propagate(x * 2.0, a, confidence=q, sparse=s, sparse_weight=w, backend=backend, **case.options())
         return (y * y).sum()
 
     compiled = torch.compile(f, fullgraph=True, backend="aot_eager")

@@ -1,0 +1,167 @@
+"""The ``warp`` backend: the kernels of warp_kernels.py as custom ops (custom_op.py).
+
+Launched on torch's current CUDA stream, every buffer allocated by torch, no host
+synchronisation inside the op, so it is safe inside a CUDA graph capture. Runs on CUDA and on
+Warp's CPU device (serial: for testing and machines without a compiler, not for speed).
+
+Warp is imported, initialised and its kernels compiled only on first use, never by
+``import sspn_ops``; Warp's kernel cache (~/.cache/warp) keeps compiled modules across
+processes. ``first_call_seconds()`` reports how long each (dtype, device) took the first time.
+"""
+from __future__ import annotations
+
+import importlib.util
+import time
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from .custom_op import empty_like_or_none, or_empty, register_propagate_ops
+
+IMPORT_ERROR: Optional[str] = None if importlib.util.find_spec("warp") else (
+    "warp-lang is not installed (pip install warp-lang; see README)"
+)
+
+_FIRST_CALL: dict = {}
+
+
+def _warp():
+    import warp as wp
+
+    if not getattr(_warp, "ready", False):
+        # Warp's start-up banner and per-module load lines are info-level: keep warnings only.
+        wp.config.log_level = wp.LOG_WARNING
+        wp.init()
+        _warp.ready = True
+    return wp
+
+
+class _Launcher:
+    """Launches kernels of one dtype on one device, on torch's current stream."""
+
+    def __init__(self, like: Tensor):
+        wp = _warp()
+        self.wp = wp
+        self.dtype = {torch.float32: wp.float32, torch.float64: wp.float64}[like.dtype]
+        self.device = wp.device_from_torch(like.device)
+        self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
+        key = (str(like.dtype), str(like.device))
+        t0 = time.perf_counter()
+        from .warp_kernels import kernels
+
+        self.k = kernels(self.dtype)
+        self.first = key not in _FIRST_CALL
+        self.key, self.t0 = key, t0
+        self.dummy = like.new_zeros(1, 1, 1, 1)
+
+    def arr(self, t: Optional[Tensor]):
+        return self.wp.from_torch(self.dummy if t is None else t, dtype=self.dtype, requires_grad=False, return_ctype=True)
+
+    def launch(self, name: str, dims, *args) -> None:
+        self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device, stream=self.stream)
+
+    def done(self) -> None:
+        if self.first:
+            if self.device.is_cuda:
+                torch.cuda.current_stream().synchronize()  # only on the very first call: timing
+            _FIRST_CALL[self.key] = time.perf_counter() - self.t0
+
+
+def first_call_seconds() -> dict:
+    """Seconds the first call took per (dtype, device): kernel build or cache load included."""
+    return dict(_FIRST_CALL)
+
+
+def _flags(affinity: Tensor, kernel_size: int, center: str, padding: str, confidence, sparse):
+    derived = int(affinity.shape[1] == kernel_size * kernel_size - 1)
+    return derived, int(center == "current"), int(padding == "zeros"), int(confidence is not None), int(sparse is not None)
+
+
+def _contiguous(*ts):
+    return [None if t is None else t.contiguous() for t in ts]
+
+
+def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject, save_states):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    x, affinity, confidence, sparse, sparse_weight = _contiguous(x, affinity, confidence, sparse, sparse_weight)
+    B, C, H, W = x.shape
+    T = iterations
+    out = torch.empty_like(x)
+    states = x.new_empty((T, *x.shape)) if save_states else x.new_empty(0)
+    if T == 0 or x.numel() == 0:
+        out.copy_(x)
+        return out, states
+    L = _Launcher(x)
+    derived, current, zeros, has_conf, has_sparse = _flags(affinity, kernel_size, center, padding, confidence, sparse)
+    dims = (B, H, W)
+    a_x, a_aff, a_q, a_s, a_sw = (L.arr(t) for t in (x, affinity, confidence, sparse, sparse_weight))
+    S0 = x
+    if has_sparse and inject == "before":
+        S0 = states[0] if save_states else torch.empty_like(x)
+        L.launch("blend", dims, a_x, a_s, a_sw, L.arr(S0))
+    elif save_states:
+        states[0].copy_(x)
+        S0 = states[0]
+    spare = None if save_states or T == 1 else torch.empty_like(x)
+    S = S0
+    for t in range(T):
+        if t == T - 1:
+            dst = out
+        elif save_states:
+            dst = states[t + 1]
+        else:  # alternate so that the last step writes `out` and no step writes what it reads
+            dst = out if (T - 1 - t) % 2 == 0 else spare
+        do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
+        L.launch("forward_step", dims, L.arr(S), a_x, a_aff, a_q, a_s, a_sw, L.arr(dst), kernel_size, dilation,
+                 derived, current, zeros, has_conf, do_blend)
+        S = dst
+    L.done()
+    return out, states
+
+
+def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    grad_out, x, affinity, confidence, sparse, sparse_weight = _contiguous(grad_out, x, affinity, confidence, sparse, sparse_weight)
+    B, C, H, W = x.shape
+    T = iterations
+    gx, ga = torch.empty_like(x), torch.empty_like(affinity)
+    gq, gs, gsw = (empty_like_or_none(t) for t in (confidence, sparse, sparse_weight))
+    if T == 0 or x.numel() == 0:
+        gx.copy_(grad_out)
+        for g in (ga, gq, gs, gsw):
+            if g is not None:
+                g.zero_()
+        return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+    L = _Launcher(x)
+    derived, current, zeros, has_conf, has_sparse = _flags(affinity, kernel_size, center, padding, confidence, sparse)
+    dims = (B, H, W)
+    # hist[t] = dL/dS_{t+1}; the sweep fills it from the last step down, and step 0 writes
+    # dL/dS_0 into grad_x.
+    hist = x.new_empty((T, B, C, H, W))
+    hist[T - 1].copy_(grad_out)
+    hist4 = L.arr(hist.view(T * B, C, H, W))
+    wcp = x.new_empty((B, 1, H, W))
+    a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
+    L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), kernel_size, dilation, derived, zeros, has_conf)
+    a_wcp, a_gx = L.arr(wcp), L.arr(gx)
+    for t in range(T - 1, -1, -1):
+        do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
+        gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
+        L.launch("backward_step", dims, hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, kernel_size, dilation,
+                 derived, current, zeros, has_conf, do_blend)
+    E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
+    states4 = L.arr(states.contiguous().view(T * B, C, H, W))
+    L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),
+             L.arr(E), L.arr(gs), L.arr(gsw), T, kernel_size, dilation, derived, current, zeros, has_conf, has_sparse,
+             int(inject == "after"))
+    if has_conf:
+        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), kernel_size, dilation, derived, zeros)
+    L.done()
+    return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+
+
+OPS = register_propagate_ops("warp", _forward, _backward)
+run = OPS.run

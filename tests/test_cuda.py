@@ -1,0 +1,98 @@
+"""CUDA: every GPU backend against the reference on the GPU, opcheck, compile, CUDA graphs,
+streams, half precision. Skipped without a CUDA device (CI); run on the GPU machine."""
+import pytest
+import torch
+
+from propagate_cases import FUSED_CASES, OPTION_CASES, Case, call, fast_backends, make_inputs, tensors
+from sspn_ops import dilated_propagate, reference
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+GPU_BACKENDS = fast_backends("cuda") if torch.cuda.is_available() else []
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+@pytest.mark.parametrize("case", OPTION_CASES[::3] + FUSED_CASES, ids=lambda c: c.id)
+def test_matches_reference_on_cuda(backend, case):
+    inputs = make_inputs(case, device="cuda", requires_grad=True)
+    ref = call(reference.dilated_propagate, inputs, case)
+    out = call(dilated_propagate, inputs, case, backend=backend)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    g = torch.randn_like(out)
+    for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
+        torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
+
+
+def test_default_backend_on_cuda_is_warp():
+    from sspn_ops.backends import select_backend
+
+    assert select_backend(None, torch.device("cuda")).name == "warp"
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_opcheck_on_cuda(backend):
+    case = Case(height=7, width=6, iterations=3, centre_given=True, inject="before")
+    inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
+    o = case.options()
+    op = getattr(torch.ops.sspn_ops, f"dilated_propagate_{backend}").default
+    torch.library.opcheck(op, (inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"],
+                               o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], True))
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_compile_fullgraph_on_cuda(backend):
+    case = Case(height=32, width=24, iterations=4)
+    inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
+
+    def f(*ts):
+        x, a, q, s, w = ts
+        return (dilated_propagate(x, a, confidence=q, sparse=s, sparse_weight=w, backend=backend, **case.options()) ** 2).sum()
+
+    args = tuple(tensors(inputs))
+    got = torch.autograd.grad(torch.compile(f, fullgraph=True)(*args), args)
+    want = torch.autograd.grad(f(*args), args)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_cuda_graph_capture_and_replay(backend):
+    case = Case(height=40, width=30, iterations=5, batch=1)
+    inputs = make_inputs(case, dtype=torch.float32, device="cuda")
+    stream = torch.cuda.Stream()
+    with torch.cuda.stream(stream):
+        call(dilated_propagate, inputs, case, backend=backend)  # warm-up (kernel build) outside capture
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=stream):
+            out = call(dilated_propagate, inputs, case, backend=backend)
+    fresh = make_inputs(case, dtype=torch.float32, device="cuda", seed=7)
+    for k, v in fresh.items():
+        if v is not None:
+            inputs[k].copy_(v)
+    graph.replay()
+    torch.cuda.synchronize()
+    torch.testing.assert_close(out, call(reference.dilated_propagate, fresh, case))
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_runs_on_the_current_stream(backend):
+    case = Case(height=256, width=256, iterations=8, batch=2)
+    inputs = make_inputs(case, dtype=torch.float32, device="cuda")
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        out = call(dilated_propagate, inputs, case, backend=backend)
+        out2 = out * 2  # ordered after our kernels only if they ran on `side`
+    torch.cuda.current_stream().wait_stream(side)
+    torch.testing.assert_close(out2, 2 * call(reference.dilated_propagate, inputs, case))
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_within_same_dtype_reference_error(backend, dtype):
+    case = FUSED_CASES[0]
+    inputs = make_inputs(case, dtype=dtype, device="cuda")
+    exact = call(reference.dilated_propagate, {k: None if v is None else v.float() for k, v in inputs.items()}, case)
+    out = call(dilated_propagate, inputs, case, backend=backend)
+    same = call(reference.dilated_propagate, inputs, case)
+    assert out.dtype == dtype
+    assert (out.float() - exact).abs().max() <= (same.float() - exact).abs().max() + torch.finfo(dtype).eps
