@@ -11,6 +11,7 @@ processes. ``first_call_seconds()`` reports how long each (dtype, device) took t
 from __future__ import annotations
 
 import importlib.util
+import threading
 import time
 from typing import Optional
 
@@ -24,6 +25,10 @@ IMPORT_ERROR: Optional[str] = None if importlib.util.find_spec("warp") else (
 )
 
 _FIRST_CALL: dict = {}
+# Recorded launches per thread, keyed by (kernel, dtype, device, dims): replaying one with new
+# parameters costs a few microseconds of Python instead of the ~20 of a full wp.launch, which
+# matters because a propagation is a chain of short kernels (README, "GPU").
+_RECORDED = threading.local()
 
 
 def _warp():
@@ -59,7 +64,22 @@ class _Launcher:
         return self.wp.from_torch(self.dummy if t is None else t, dtype=self.dtype, requires_grad=False, return_ctype=True)
 
     def launch(self, name: str, dims, *args) -> None:
-        self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device, stream=self.stream)
+        self.recorded(name, dims, args).launch(self.stream)
+
+    def recorded(self, name: str, dims, args):
+        """The recorded launch of kernel `name` over `dims`, its parameters set to `args`."""
+        cache = getattr(_RECORDED, "launches", None)
+        if cache is None:
+            cache = _RECORDED.launches = {}
+        key = (name, self.dtype, self.device.alias, tuple(dims))
+        rec = cache.get(key)
+        if rec is None:
+            rec = cache[key] = self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device,
+                                              record_cmd=True)
+        else:
+            for i, v in enumerate(args):
+                rec.set_param_at_index_from_ctype(i, v)
+        return rec
 
     def done(self) -> None:
         if self.first:
@@ -97,25 +117,36 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     derived, current, zeros, has_conf, has_sparse = _flags(affinity, kernel_size, center, padding, confidence, sparse)
     dims = (B, H, W)
     a_x, a_aff, a_q, a_s, a_sw = (L.arr(t) for t in (x, affinity, confidence, sparse, sparse_weight))
-    S0 = x
+    # Buffers as (array, slot): the saved states are one (T*B,C,H,W) array indexed by step.
+    a_out = L.arr(out)
+    states4 = L.arr(states.view(T * B, C, H, W)) if save_states else None
+    if save_states:
+        S = (states4, 0)
+    elif has_sparse and inject == "before":
+        S = (L.arr(torch.empty_like(x)), 0)
+    else:
+        S = (a_x, 0)
     if has_sparse and inject == "before":
-        S0 = states[0] if save_states else torch.empty_like(x)
-        L.launch("blend", dims, a_x, a_s, a_sw, L.arr(S0))
+        L.launch("blend", dims, a_x, a_s, a_sw, S[0])  # into slot 0 of S
     elif save_states:
         states[0].copy_(x)
-        S0 = states[0]
-    spare = None if save_states or T == 1 else torch.empty_like(x)
-    S = S0
+    spare = (L.arr(torch.empty_like(x)), 0) if not save_states and T > 1 else None
+    step = None
     for t in range(T):
         if t == T - 1:
-            dst = out
+            dst = (a_out, 0)
         elif save_states:
-            dst = states[t + 1]
+            dst = (states4, t + 1)
         else:  # alternate so that the last step writes `out` and no step writes what it reads
-            dst = out if (T - 1 - t) % 2 == 0 else spare
+            dst = (a_out, 0) if (T - 1 - t) % 2 == 0 else spare
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
-        L.launch("forward_step", dims, L.arr(S), a_x, a_aff, a_q, a_s, a_sw, L.arr(dst), kernel_size, dilation,
-                 derived, current, zeros, has_conf, do_blend)
+        if step is None:
+            step = L.recorded("forward_step", dims, (S[0], S[1], a_x, a_aff, a_q, a_s, a_sw, dst[0], dst[1], kernel_size,
+                                                     dilation, derived, current, zeros, has_conf, do_blend))
+        else:  # only the state, the destination and the blend flag change from step to step
+            for i, v in ((0, S[0]), (1, S[1]), (7, dst[0]), (8, dst[1]), (15, do_blend)):
+                step.set_param_at_index_from_ctype(i, v)
+        step.launch(L.stream)
         S = dst
     L.done()
     return out, states
@@ -147,11 +178,19 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
     L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), kernel_size, dilation, derived, zeros, has_conf)
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
+    step = None
     for t in range(T - 1, -1, -1):
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
         gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
-        L.launch("backward_step", dims, hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, kernel_size, dilation,
-                 derived, current, zeros, has_conf, do_blend)
+        if step is None:
+            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, kernel_size,
+                                                      dilation, derived, current, zeros, has_conf, do_blend))
+        else:
+            step.set_param_at_index_from_ctype(1, t)
+            step.set_param_at_index_from_ctype(6, gout)
+            step.set_param_at_index_from_ctype(7, slot)
+            step.set_param_at_index_from_ctype(14, do_blend)
+        step.launch(L.stream)
     E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
     states4 = L.arr(states.contiguous().view(T * B, C, H, W))
     L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),

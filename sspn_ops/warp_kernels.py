@@ -59,15 +59,20 @@ def kernels(dtype) -> dict:
             out[b, ch, r, col] = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * x[b, ch, r, col]
 
     @wp.kernel(module="unique", enable_backward=False)
-    def forward_step(S: wp.array4d(dtype=dtype), x0: wp.array4d(dtype=dtype), aff: wp.array4d(dtype=dtype),
-                     conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
-                     out: wp.array4d(dtype=dtype), k: int, d: int, derived: int, current: int, zeros: int,
-                     has_conf: int, do_blend: int):
-        b, r, col = wp.tid()
-        H = S.shape[2]
-        W = S.shape[3]
+    def forward_step(S: wp.array4d(dtype=dtype), s_slot: int, x0: wp.array4d(dtype=dtype),
+                     aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
+                     sw: wp.array4d(dtype=dtype), out: wp.array4d(dtype=dtype), o_slot: int, k: int, d: int,
+                     derived: int, current: int, zeros: int, has_conf: int, do_blend: int):
+        # S and out hold states in batch-major slots ([slot*B + b]), so that a chain of steps
+        # through the saved-states buffer changes two ints per launch, not two arrays.
+        b0, r, col = wp.tid()
+        B = aff.shape[0]
+        b = b0
+        sb = s_slot * B + b0
+        H = aff.shape[2]
+        W = aff.shape[3]
         kk = k * k
-        for ch in range(S.shape[1]):
+        for ch in range(x0.shape[1]):
             wsum = dtype(0.0)
             acc = dtype(0.0)
             for n in range(kk - 1):
@@ -86,7 +91,7 @@ def kernels(dtype) -> dict:
                     if has_conf != 0:
                         w = a * conf[b, 0, rs, cs]
                     wsum += w
-                    acc += w * S[b, ch, rs, cs]
+                    acc += w * S[sb, ch, rs, cs]
                 elif has_conf == 0:
                     wsum += a  # outside with zero padding: no value, the weight stays
             wc = dtype(1.0) - wsum
@@ -94,12 +99,12 @@ def kernels(dtype) -> dict:
                 wc = aff[b, kk // 2, r, col]
             y = x0[b, ch, r, col]
             if current != 0:
-                y = S[b, ch, r, col]
+                y = S[sb, ch, r, col]
             v = wc * y + acc
             if do_blend != 0:
                 w = sw[b, 0, r, col]
                 v = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * v
-            out[b, ch, r, col] = v
+            out[o_slot * B + b, ch, r, col] = v
 
     @wp.kernel(module="unique", enable_backward=False)
     def centre_weight(aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), wc_out: wp.array4d(dtype=dtype),
