@@ -26,4 +26,3 @@ for stage in "$@"; do
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done
-python3 -c "from sspn_ops import warp_backend; print('first call s', warp_backend.first_call_seconds())" 2>/dev/null || true

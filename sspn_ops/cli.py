@@ -98,6 +98,10 @@ def _bench(args: argparse.Namespace) -> int:
     title = (f"B={args.batch} {args.width}x{args.height} fp32 on {machine_description(device)}\n"
              f"(median of {args.repeat} runs; the eager reference gets a third as many)")
     print(format_table(results, title))
+    from . import warp_backend
+
+    for (dtype, dev), seconds in warp_backend.first_call_seconds().items():
+        print(f"warp first call on {dev} ({dtype}): {seconds:.2f} s (kernel build, or load from Warp's kernel cache)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"title": title, "results": to_dicts(results)}, f, indent=2)
