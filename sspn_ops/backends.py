@@ -36,7 +36,7 @@ class BackendStatus:
 
     def __str__(self) -> str:
         state = "available" if self.available else f"unavailable: {self.reason}"
-        return f"{self.name:<10} {self.devices:<14} {state}"
+        return f"{self.name:<10} {self.devices:<28} {state}"
 
 
 def _reference_run(x, affinity, confidence, sparse, sparse_weight, **options):
@@ -90,6 +90,9 @@ def available_backends() -> dict[str, BackendStatus]:
     """Every known backend, whether it can run here and, if not, why."""
     out = {}
     for name, b in BACKENDS.items():
-        devices = "/".join(b.device_types) if b.device_types else "any device"
+        types = [t for t in b.device_types if t != "cuda" or torch.cuda.is_available()]
+        devices = "/".join(types) if b.device_types else "any device"
+        if "cuda" in b.device_types and not torch.cuda.is_available():
+            devices += " (no CUDA device here)"
         out[name] = BackendStatus(name, b.unavailable_reason is None, devices, b.unavailable_reason or "")
     return out
