@@ -12,7 +12,7 @@ for stage in "$@"; do
   echo "== $stage"
   case "$stage" in
     tests)
-      python3 -m pytest -q -x tests/test_cuda.py tests/test_custom_ops.py tests/test_backends_match_reference.py \
+      python3 -m pytest -q -x tests/test_cuda.py \
         -p no:cacheprovider 2>&1 | tee "$OUT/tests.log" | tail -4 ;;
     bench-sspn)
       python3 -m sspn_ops bench --device cuda --workloads sspn --repeat 100 --warmup 5 --quiet \

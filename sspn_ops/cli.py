@@ -100,8 +100,9 @@ def _bench(args: argparse.Namespace) -> int:
     print(format_table(results, title))
     from . import warp_backend
 
-    for (dtype, dev), seconds in warp_backend.first_call_seconds().items():
-        print(f"warp first call on {dev} ({dtype}): {seconds:.2f} s (kernel build, or load from Warp's kernel cache)")
+    for (dtype, dev, config), seconds in warp_backend.first_call_seconds().items():
+        print(f"warp first call on {dev} ({dtype}, kernel_size {config[0]}): {seconds:.2f} s "
+              "(kernel build, or load from Warp's kernel cache)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"title": title, "results": to_dicts(results)}, f, indent=2)

@@ -45,17 +45,17 @@ def _warp():
 class _Launcher:
     """Launches kernels of one dtype on one device, on torch's current stream."""
 
-    def __init__(self, like: Tensor):
+    def __init__(self, like: Tensor, config: tuple):
         wp = _warp()
         self.wp = wp
         self.dtype = {torch.float32: wp.float32, torch.float64: wp.float64}[like.dtype]
         self.device = wp.device_from_torch(like.device)
         self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
-        key = (str(like.dtype), str(like.device))
+        key = (str(like.dtype), str(like.device), config)
         t0 = time.perf_counter()
         from .warp_kernels import kernels
 
-        self.k = kernels(self.dtype)
+        self.k = kernels(self.dtype, *config)
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
         self.dummy = like.new_zeros(1, 1, 1, 1)
@@ -71,7 +71,7 @@ class _Launcher:
         cache = getattr(_RECORDED, "launches", None)
         if cache is None:
             cache = _RECORDED.launches = {}
-        key = (name, self.dtype, self.device.alias, tuple(dims))
+        key = (self.k[name], self.device.alias, tuple(dims))
         rec = cache.get(key)
         if rec is None:
             rec = cache[key] = self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device,
@@ -93,9 +93,9 @@ def first_call_seconds() -> dict:
     return dict(_FIRST_CALL)
 
 
-def _flags(affinity: Tensor, kernel_size: int, center: str, padding: str, confidence, sparse):
-    derived = int(affinity.shape[1] == kernel_size * kernel_size - 1)
-    return derived, int(center == "current"), int(padding == "zeros"), int(confidence is not None), int(sparse is not None)
+def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple:
+    """The runtime flags every kernel takes last: derived centre, current centre, confidence."""
+    return int(affinity.shape[1] == kernel_size * kernel_size - 1), int(center == "current"), int(confidence is not None)
 
 
 def _contiguous(*ts):
@@ -113,8 +113,9 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     if T == 0 or x.numel() == 0:
         out.copy_(x)
         return out, states
-    L = _Launcher(x)
-    derived, current, zeros, has_conf, has_sparse = _flags(affinity, kernel_size, center, padding, confidence, sparse)
+    L = _Launcher(x, (kernel_size, int(padding == "zeros")))
+    flags = _flags(affinity, kernel_size, center, confidence)
+    has_sparse = sparse is not None
     dims = (B, H, W)
     a_x, a_aff, a_q, a_s, a_sw = (L.arr(t) for t in (x, affinity, confidence, sparse, sparse_weight))
     # Buffers as (array, slot): the saved states are one (T*B,C,H,W) array indexed by step.
@@ -141,10 +142,10 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
             dst = (a_out, 0) if (T - 1 - t) % 2 == 0 else spare
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
         if step is None:
-            step = L.recorded("forward_step", dims, (S[0], S[1], a_x, a_aff, a_q, a_s, a_sw, dst[0], dst[1], kernel_size,
-                                                     dilation, derived, current, zeros, has_conf, do_blend))
+            step = L.recorded("forward_step", dims, (S[0], S[1], a_x, a_aff, a_q, a_s, a_sw, dst[0], dst[1], dilation,
+                                                     do_blend, *flags))
         else:  # only the state, the destination and the blend flag change from step to step
-            for i, v in ((0, S[0]), (1, S[1]), (7, dst[0]), (8, dst[1]), (15, do_blend)):
+            for i, v in ((0, S[0]), (1, S[1]), (7, dst[0]), (8, dst[1]), (10, do_blend)):
                 step.set_param_at_index_from_ctype(i, v)
         step.launch(L.stream)
         S = dst
@@ -166,8 +167,9 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
             if g is not None:
                 g.zero_()
         return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
-    L = _Launcher(x)
-    derived, current, zeros, has_conf, has_sparse = _flags(affinity, kernel_size, center, padding, confidence, sparse)
+    L = _Launcher(x, (kernel_size, int(padding == "zeros")))
+    derived, current, _ = flags = _flags(affinity, kernel_size, center, confidence)
+    has_conf, has_sparse = int(confidence is not None), int(sparse is not None)
     dims = (B, H, W)
     # hist[t] = dL/dS_{t+1}; the sweep fills it from the last step down, and step 0 writes
     # dL/dS_0 into grad_x.
@@ -176,28 +178,25 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     hist4 = L.arr(hist.view(T * B, C, H, W))
     wcp = x.new_empty((B, 1, H, W))
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
-    L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), kernel_size, dilation, derived, zeros, has_conf)
+    L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), dilation, derived, has_conf)
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
     step = None
     for t in range(T - 1, -1, -1):
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
         gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
         if step is None:
-            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, kernel_size,
-                                                      dilation, derived, current, zeros, has_conf, do_blend))
+            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, dilation, do_blend,
+                                                      *flags))
         else:
-            step.set_param_at_index_from_ctype(1, t)
-            step.set_param_at_index_from_ctype(6, gout)
-            step.set_param_at_index_from_ctype(7, slot)
-            step.set_param_at_index_from_ctype(14, do_blend)
+            for i, v in ((1, t), (6, gout), (7, slot), (9, do_blend)):
+                step.set_param_at_index_from_ctype(i, v)
         step.launch(L.stream)
     E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
     states4 = L.arr(states.contiguous().view(T * B, C, H, W))
     L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),
-             L.arr(E), L.arr(gs), L.arr(gsw), T, kernel_size, dilation, derived, current, zeros, has_conf, has_sparse,
-             int(inject == "after"))
+             L.arr(E), L.arr(gs), L.arr(gsw), T, dilation, has_sparse, int(inject == "after"), *flags)
     if has_conf:
-        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), kernel_size, dilation, derived, zeros)
+        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), dilation, derived)
     L.done()
     return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
 

@@ -47,8 +47,18 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
 
 
 @functools.lru_cache(maxsize=None)
-def kernels(dtype) -> dict:
-    """The kernels for one float type (wp.float32 or wp.float64), built once."""
+def kernels(dtype, k: int, zeros: int) -> dict:
+    """The kernels for one float type, kernel size and padding, built once.
+
+    The kernel size and the padding are compile-time constants of the generated code (closure
+    variables become constants in Warp): the neighbour loop is unrolled and the border logic
+    of the other padding vanishes. The other options are uniform runtime flags, which cost a
+    branch that every thread takes alike; making them constants too multiplied the modules to
+    build (48 configurations) for no measurable gain. Each (dtype, k, padding) is one module
+    per kernel in Warp's kernel cache.
+    """
+    kk = k * k
+    NB = kk - 1
 
     @wp.kernel(module="unique", enable_backward=False)
     def blend(x: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
@@ -61,8 +71,8 @@ def kernels(dtype) -> dict:
     @wp.kernel(module="unique", enable_backward=False)
     def forward_step(S: wp.array4d(dtype=dtype), s_slot: int, x0: wp.array4d(dtype=dtype),
                      aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
-                     sw: wp.array4d(dtype=dtype), out: wp.array4d(dtype=dtype), o_slot: int, k: int, d: int,
-                     derived: int, current: int, zeros: int, has_conf: int, do_blend: int):
+                     sw: wp.array4d(dtype=dtype), out: wp.array4d(dtype=dtype), o_slot: int, d: int,
+                     do_blend: int, derived: int, current: int, has_conf: int):
         # S and out hold states in batch-major slots ([slot*B + b]), so that a chain of steps
         # through the saved-states buffer changes two ints per launch, not two arrays.
         b0, r, col = wp.tid()
@@ -71,11 +81,10 @@ def kernels(dtype) -> dict:
         sb = s_slot * B + b0
         H = aff.shape[2]
         W = aff.shape[3]
-        kk = k * k
         for ch in range(x0.shape[1]):
             wsum = dtype(0.0)
             acc = dtype(0.0)
-            for n in range(kk - 1):
+            for n in range(NB):
                 p = window_pos(n, kk)
                 rr = r + (p // k - k // 2) * d
                 cc = col + (p % k - k // 2) * d
@@ -108,16 +117,15 @@ def kernels(dtype) -> dict:
 
     @wp.kernel(module="unique", enable_backward=False)
     def centre_weight(aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), wc_out: wp.array4d(dtype=dtype),
-                      k: int, d: int, derived: int, zeros: int, has_conf: int):
+                      d: int, derived: int, has_conf: int):
         b, r, col = wp.tid()
         H = aff.shape[2]
         W = aff.shape[3]
-        kk = k * k
         if derived == 0:
             wc_out[b, 0, r, col] = aff[b, kk // 2, r, col]
             return
         wsum = dtype(0.0)
-        for n in range(kk - 1):
+        for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - k // 2) * d
             cc = col + (p % k - k // 2) * d
@@ -132,8 +140,8 @@ def kernels(dtype) -> dict:
     @wp.kernel(module="unique", enable_backward=False)
     def backward_step(gin: wp.array4d(dtype=dtype), gin_slot: int, wcp: wp.array4d(dtype=dtype),
                       aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
-                      gout: wp.array4d(dtype=dtype), gout_slot: int, k: int, d: int, derived: int, current: int,
-                      zeros: int, has_conf: int, do_blend: int):
+                      gout: wp.array4d(dtype=dtype), gout_slot: int, d: int, do_blend: int,
+                      derived: int, current: int, has_conf: int):
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends. gin/gout rows are batch-major slots:
         # [slot*B + b] (the history of dL/dS keeps one slot per step).
@@ -141,23 +149,32 @@ def kernels(dtype) -> dict:
         B = aff.shape[0]
         H = aff.shape[2]
         W = aff.shape[3]
-        kk = k * k
         gi = gin_slot * B + b
         for ch in range(gin.shape[1]):
             total = dtype(0.0)
-            for n in range(kk - 1):
+            for n in range(NB):
                 p = window_pos(n, kk)
                 dy = (p // k - k // 2) * d
                 dx = (p % k - k // 2) * d
                 a_ch = n
                 if derived == 0:
                     a_ch = p
-                for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
-                    for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+                if zeros != 0:
+                    # One source pixel per neighbour with zero padding.
+                    ri = r - dy
+                    ci = col - dx
+                    if ri >= 0 and ri < H and ci >= 0 and ci < W:
                         h = gin[gi, ch, ri, ci]
                         if do_blend != 0:
                             h = (dtype(1.0) - sw[b, 0, ri, ci]) * h
                         total += aff[b, a_ch, ri, ci] * h
+                else:
+                    for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
+                        for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+                            h = gin[gi, ch, ri, ci]
+                            if do_blend != 0:
+                                h = (dtype(1.0) - sw[b, 0, ri, ci]) * h
+                            total += aff[b, a_ch, ri, ci] * h
             v = total
             if has_conf != 0:
                 v = conf[b, 0, r, col] * total
@@ -173,8 +190,8 @@ def kernels(dtype) -> dict:
                    aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
                    sw: wp.array4d(dtype=dtype), wcp: wp.array4d(dtype=dtype), grad_x: wp.array4d(dtype=dtype),
                    grad_aff: wp.array4d(dtype=dtype), E: wp.array4d(dtype=dtype), grad_sparse: wp.array4d(dtype=dtype),
-                   grad_sw: wp.array4d(dtype=dtype), T: int, k: int, d: int, derived: int, current: int, zeros: int,
-                   has_conf: int, has_sparse: int, inject_after: int):
+                   grad_sw: wp.array4d(dtype=dtype), T: int, d: int, has_sparse: int, inject_after: int,
+                   derived: int, current: int, has_conf: int):
         # Per pixel i, over all steps: G_n = sum_t sum_ch h_t S_t(nb_n), G_c = sum_t sum_ch h_t Y_t;
         # grad_sparse, grad_sparse_weight (x'_t recomputed), the initial-centre and pre-blend
         # terms of grad_x; grad_affinity = E_n q_n with E_n = G_n - G_c (derived centre).
@@ -184,7 +201,6 @@ def kernels(dtype) -> dict:
         C = x.shape[1]
         H = aff.shape[2]
         W = aff.shape[3]
-        kk = k * k
         one = dtype(1.0)
         w_s = dtype(0.0)
         if has_sparse != 0:
@@ -204,7 +220,7 @@ def kernels(dtype) -> dict:
                 gc += h * y
         if derived == 0:
             grad_aff[b, kk // 2, r, col] = gc
-        for n in range(kk - 1):
+        for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - k // 2) * d
             cc = col + (p % k - k // 2) * d
@@ -252,7 +268,7 @@ def kernels(dtype) -> dict:
                     g0 += wc * h
                 if blend_t:
                     xp = wc * y
-                    for n in range(kk - 1):
+                    for n in range(NB):
                         p = window_pos(n, kk)
                         rr = r + (p // k - k // 2) * d
                         cc = col + (p % k - k // 2) * d
@@ -283,22 +299,27 @@ def kernels(dtype) -> dict:
 
     @wp.kernel(module="unique", enable_backward=False)
     def confidence_grad(aff: wp.array4d(dtype=dtype), E: wp.array4d(dtype=dtype), grad_conf: wp.array4d(dtype=dtype),
-                        k: int, d: int, derived: int, zeros: int):
+                        d: int, derived: int):
         b, r, col = wp.tid()
         H = aff.shape[2]
         W = aff.shape[3]
-        kk = k * k
         total = dtype(0.0)
-        for n in range(kk - 1):
+        for n in range(NB):
             p = window_pos(n, kk)
             dy = (p // k - k // 2) * d
             dx = (p % k - k // 2) * d
             a_ch = n
             if derived == 0:
                 a_ch = p
-            for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
-                for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+            if zeros != 0:
+                ri = r - dy
+                ci = col - dx
+                if ri >= 0 and ri < H and ci >= 0 and ci < W:
                     total += aff[b, a_ch, ri, ci] * E[b, n, ri, ci]
+            else:
+                for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
+                    for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+                        total += aff[b, a_ch, ri, ci] * E[b, n, ri, ci]
         grad_conf[b, 0, r, col] = total
 
     return {
