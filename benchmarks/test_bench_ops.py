@@ -8,16 +8,14 @@ import pytest
 import torch
 
 from sspn_ops.backends import BACKENDS
-from sspn_ops.bench import MODES, make_runner
+from sspn_ops.bench import MODES, make_step
 from sspn_ops.memory import peak_memory
-from sspn_ops.workloads import WORKLOADS, trainable_tensors
-
-_compiled = {}
-
+from sspn_ops.workloads import WORKLOADS
 
 def _impls():
     fused = [n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None]
-    return fused + ["reference", "compiled"]
+    base = fused + ["reference", "compiled"]
+    return base + [f"{i}+graph" for i in base]
 
 
 @pytest.mark.parametrize("impl", _impls())
@@ -25,22 +23,20 @@ def _impls():
 @pytest.mark.parametrize("workload", list(WORKLOADS))
 def test_propagation(benchmark, bench_config, workload, mode, impl):
     device = bench_config["device"]
-    if impl not in ("reference", "compiled") and not BACKENDS[impl].runs_on(device.type):
+    base = impl.split("+")[0]
+    if impl.endswith("+graph") and device.type != "cuda":
+        pytest.skip("CUDA graphs need --bench-device cuda")
+    if base not in ("reference", "compiled") and not BACKENDS[base].runs_on(device.type):
         pytest.skip(f"{impl} does not run on {device}")
+    if base == "warp" and device.type == "cpu":
+        pytest.skip("Warp's CPU device is serial: a test device, not one to benchmark")
     wl = WORKLOADS[workload]
     inputs = wl.make_inputs(bench_config["batch"], bench_config["height"], bench_config["width"], device=device,
                             requires_grad=(mode != "forward"))
-    key = (workload, impl)
-    run = _compiled.setdefault(key, make_runner(wl, impl)) if impl == "compiled" else make_runner(wl, impl)
-    params = trainable_tensors(inputs)
+    raw = make_step(wl, impl, mode, inputs, device)
 
     def once():
-        if mode == "forward":
-            with torch.no_grad():
-                run(inputs)
-        else:
-            out = run(inputs)
-            torch.autograd.grad(out, params, torch.ones_like(out))
+        raw()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
 

@@ -95,12 +95,11 @@ def _captured(once: Callable[[], None], device: torch.device) -> Callable[[], No
     return graph.replay
 
 
-def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
-    """Times one implementation of one workload in one mode; memory from one extra run.
-
-    ``impl`` may end in "+graph" (CUDA only): the whole workload is captured once into a CUDA
-    graph and replays are timed, which removes the per-launch host cost.
-    """
+def make_step(workload: Workload, impl: str, mode: str, inputs: dict, device: torch.device) -> Callable[[], None]:
+    """One run of `workload` by `impl` in `mode` ("forward" under no_grad, or forward and the
+    gradients of every trainable input), as a callable. ``impl`` may end in "+graph" (CUDA
+    only): the whole run is captured once into a CUDA graph and the callable replays it, which
+    removes the per-launch host cost."""
     graphed = impl.endswith("+graph")
     run = make_runner(workload, impl[: -len("+graph")] if graphed else impl)
     params = trainable_tensors(inputs)
@@ -113,10 +112,17 @@ def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: i
             out = run(inputs)
             torch.autograd.grad(out, params, torch.ones_like(out))
 
-    if graphed:
-        if device.type != "cuda":
-            raise ValueError(f"{impl!r} needs a CUDA device, got {device}")
-        once = _captured(once, device)
+    if not graphed:
+        return once
+    if device.type != "cuda":
+        raise ValueError(f"{impl!r} needs a CUDA device, got {device}")
+    return _captured(once, device)
+
+
+def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
+    """Times one implementation of one workload in one mode (medians of `repeat` runs after
+    `warmup`); peak memory from one extra run."""
+    once = make_step(workload, impl, mode, inputs, device)
     for _ in range(warmup):
         once()
     _sync(device)

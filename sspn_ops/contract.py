@@ -39,6 +39,16 @@ def check_kernel_size(kernel_size: object) -> None:
         raise ValueError(f"kernel_size must be odd and at most {MAX_KERNEL_SIZE} (3, 5, 7, ...), got {kernel_size}")
 
 
+def check_options(*, kernel_size: object, dilation: object, iterations: object, center: object, padding: object, inject: object) -> None:
+    """Validates the non-tensor options of the op (shared by the op and the nn modules)."""
+    check_kernel_size(kernel_size)
+    check_int("dilation", dilation, 1)
+    check_int("iterations", iterations, 0)
+    check_choice("center", center, CENTERS)
+    check_choice("padding", padding, PADDINGS)
+    check_choice("inject", inject, INJECTS)
+
+
 def _check_tensor(name: str, t: object, ref: Tensor, shape: tuple[int, ...]) -> None:
     if not isinstance(t, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
@@ -77,12 +87,7 @@ def check_propagate_args(
         raise TypeError(f"x must have a floating-point dtype, got {x.dtype}")
     if x.dim() != 4:
         raise ValueError(f"x must be 4-D (B,C,H,W), got shape {tuple(x.shape)}")
-    check_kernel_size(kernel_size)
-    check_int("dilation", dilation, 1)
-    check_int("iterations", iterations, 0)
-    check_choice("center", center, CENTERS)
-    check_choice("padding", padding, PADDINGS)
-    check_choice("inject", inject, INJECTS)
+    check_options(kernel_size=kernel_size, dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
     if not isinstance(affinity, Tensor):
         raise TypeError(f"affinity must be a torch.Tensor, got {type(affinity).__name__}")
     if affinity.dim() != 4:

@@ -6,7 +6,7 @@ from typing import Optional, Sequence, Union
 from torch import Tensor, nn
 
 from .affinity import normalize_affinity
-from .contract import CENTERS, INJECTS, PADDINGS, check_choice, check_int, check_kernel_size
+from .contract import check_options
 from .propagate import dilated_propagate
 from .schedule import coarse_to_fine_propagate
 
@@ -21,12 +21,7 @@ class DilatedPropagation(nn.Module):
 
     def __init__(self, kernel_size: int = 3, dilation: int = 1, iterations: int = 1, *, center: str = "current", padding: str = "zeros", inject: str = "after", normalize: Optional[str] = None, backend: Optional[str] = None) -> None:
         super().__init__()
-        check_kernel_size(kernel_size)
-        check_int("dilation", dilation, 1)
-        check_int("iterations", iterations, 0)
-        check_choice("center", center, CENTERS)
-        check_choice("padding", padding, PADDINGS)
-        check_choice("inject", inject, INJECTS)
+        check_options(kernel_size=kernel_size, dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
         self.kernel_size, self.dilation, self.iterations = kernel_size, dilation, iterations
         self.center, self.padding, self.inject = center, padding, inject
         self.normalize, self.backend = normalize, backend
