@@ -58,10 +58,12 @@ class _Launcher:
         self.k = kernels(self.dtype, *config)
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
-        self.dummy = like.new_zeros(1, 1, 1, 1)
+        self.dummy = like.new_zeros(1)
 
     def arr(self, t: Optional[Tensor]):
-        return self.wp.from_torch(self.dummy if t is None else t, dtype=self.dtype, requires_grad=False, return_ctype=True)
+        """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets)."""
+        flat = (self.dummy if t is None else t).view(-1)
+        return self.wp.from_torch(flat, dtype=self.dtype, requires_grad=False, return_ctype=True)
 
     def launch(self, name: str, dims, *args) -> None:
         self.recorded(name, dims, args).launch(self.stream)
@@ -71,7 +73,7 @@ class _Launcher:
         cache = getattr(_RECORDED, "launches", None)
         if cache is None:
             cache = _RECORDED.launches = {}
-        key = (self.k[name], self.device.alias, tuple(dims))
+        key = (self.k[name], self.device.alias, dims)
         rec = cache.get(key)
         if rec is None:
             rec = cache[key] = self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device,
@@ -98,6 +100,14 @@ def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple
     return int(affinity.shape[1] == kernel_size * kernel_size - 1), int(center == "current"), int(confidence is not None)
 
 
+def _check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
+    """The kernels index with 32-bit offsets: every buffer must hold fewer than 2**31 elements."""
+    largest = max(x.numel() * max(iterations, 1), affinity.numel())
+    if largest >= 2**31:
+        raise ValueError(f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} "
+                         f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch")
+
+
 def _contiguous(*ts):
     return [None if t is None else t.contiguous() for t in ts]
 
@@ -113,14 +123,16 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     if T == 0 or x.numel() == 0:
         out.copy_(x)
         return out, states
+    _check_int32(x, affinity, T)
     L = _Launcher(x, (kernel_size, int(padding == "zeros")))
     flags = _flags(affinity, kernel_size, center, confidence)
     has_sparse = sparse is not None
-    dims = (B, H, W)
+    dims = B * H * W
+    K = affinity.shape[1]
     a_x, a_aff, a_q, a_s, a_sw = (L.arr(t) for t in (x, affinity, confidence, sparse, sparse_weight))
     # Buffers as (array, slot): the saved states are one (T*B,C,H,W) array indexed by step.
     a_out = L.arr(out)
-    states4 = L.arr(states.view(T * B, C, H, W)) if save_states else None
+    states4 = L.arr(states) if save_states else None
     if save_states:
         S = (states4, 0)
     elif has_sparse and inject == "before":
@@ -128,7 +140,7 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     else:
         S = (a_x, 0)
     if has_sparse and inject == "before":
-        L.launch("blend", dims, a_x, a_s, a_sw, S[0])  # into slot 0 of S
+        L.launch("blend", dims, a_x, a_s, a_sw, S[0], C, H, W)  # into slot 0 of S
     elif save_states:
         states[0].copy_(x)
     spare = (L.arr(torch.empty_like(x)), 0) if not save_states and T > 1 else None
@@ -142,10 +154,10 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
             dst = (a_out, 0) if (T - 1 - t) % 2 == 0 else spare
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
         if step is None:
-            step = L.recorded("forward_step", dims, (S[0], S[1], a_x, a_aff, a_q, a_s, a_sw, dst[0], dst[1], dilation,
-                                                     do_blend, *flags))
+            step = L.recorded("forward_step", dims, (S[0], S[1], a_x, a_aff, a_q, a_s, a_sw, dst[0], dst[1], B, C, H, W,
+                                                     K, dilation, do_blend, *flags))
         else:  # only the state, the destination and the blend flag change from step to step
-            for i, v in ((0, S[0]), (1, S[1]), (7, dst[0]), (8, dst[1]), (10, do_blend)):
+            for i, v in ((0, S[0]), (1, S[1]), (7, dst[0]), (8, dst[1]), (15, do_blend)):
                 step.set_param_at_index_from_ctype(i, v)
         step.launch(L.stream)
         S = dst
@@ -167,36 +179,38 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
             if g is not None:
                 g.zero_()
         return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+    _check_int32(x, affinity, T)
     L = _Launcher(x, (kernel_size, int(padding == "zeros")))
     derived, current, _ = flags = _flags(affinity, kernel_size, center, confidence)
     has_conf, has_sparse = int(confidence is not None), int(sparse is not None)
-    dims = (B, H, W)
+    dims = B * H * W
+    K = affinity.shape[1]
     # hist[t] = dL/dS_{t+1}; the sweep fills it from the last step down, and step 0 writes
     # dL/dS_0 into grad_x.
     hist = x.new_empty((T, B, C, H, W))
     hist[T - 1].copy_(grad_out)
-    hist4 = L.arr(hist.view(T * B, C, H, W))
+    hist4 = L.arr(hist)
     wcp = x.new_empty((B, 1, H, W))
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
-    L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), dilation, derived, has_conf)
+    L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), H, W, K, dilation, derived, has_conf)
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
     step = None
     for t in range(T - 1, -1, -1):
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
         gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
         if step is None:
-            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, dilation, do_blend,
-                                                      *flags))
+            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W, K,
+                                                      dilation, do_blend, *flags))
         else:
-            for i, v in ((1, t), (6, gout), (7, slot), (9, do_blend)):
+            for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
                 step.set_param_at_index_from_ctype(i, v)
         step.launch(L.stream)
     E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
-    states4 = L.arr(states.contiguous().view(T * B, C, H, W))
+    states4 = L.arr(states.contiguous())
     L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),
-             L.arr(E), L.arr(gs), L.arr(gsw), T, dilation, has_sparse, int(inject == "after"), *flags)
+             L.arr(E), L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(inject == "after"), *flags)
     if has_conf:
-        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), dilation, derived)
+        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), H, W, K, dilation, derived)
     L.done()
     return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
 

@@ -1,12 +1,16 @@
 """NVIDIA Warp kernels of dilated propagation (the same maths as csrc/propagate.cpp).
 
-One thread per pixel, all channels in the thread. Kernels are built per float type on first use
-(``kernels(wp.float32)``), never at import, and Warp's kernel cache keeps the compiled modules
-across processes. Notation as in csrc/propagate.cpp: S_t the state step t reads, w_n the weight
-of neighbour n (affinity times the confidence at the neighbour), w_c the centre weight.
+One thread per pixel, all channels in the thread. Arrays are flat (1-D views of contiguous
+NCHW tensors) indexed with 32-bit offsets: Warp's 4-D indexing computes a 64-bit byte offset
+from four strides on every access, which the neighbour loops do two dozen times per pixel.
+Kernels are built per (float type, kernel size, padding) on first use, never at import, and
+Warp's kernel cache keeps the compiled modules across processes. Notation as in
+csrc/propagate.cpp: S_t the state step t reads, w_n the weight of neighbour n (affinity times
+the confidence at the neighbour), w_c the centre weight.
 
 Flags are ints (0/1): Warp kernels take no Python bools. Absent optional inputs are passed as
-1-element dummies with their flag 0.
+1-element dummies with their flag 0. States and gradients of several steps live in one flat
+buffer of batch-major slots: slot s of batch b starts at ((s*B + b)*C)*H*W.
 """
 from __future__ import annotations
 
@@ -54,108 +58,122 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     variables become constants in Warp): the neighbour loop is unrolled and the border logic
     of the other padding vanishes. The other options are uniform runtime flags, which cost a
     branch that every thread takes alike; making them constants too multiplied the modules to
-    build (48 configurations) for no measurable gain. Each (dtype, k, padding) is one module
-    per kernel in Warp's kernel cache.
+    build (48 configurations) for no measurable gain on an H100.
     """
     kk = k * k
     NB = kk - 1
+    half = k // 2
+    centre = kk // 2
 
     @wp.kernel(module="unique", enable_backward=False)
-    def blend(x: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
-              out: wp.array4d(dtype=dtype)):
-        b, r, col = wp.tid()
-        w = sw[b, 0, r, col]
-        for ch in range(x.shape[1]):
-            out[b, ch, r, col] = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * x[b, ch, r, col]
+    def blend(x: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+              out: wp.array(dtype=dtype), C: int, H: int, W: int):
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        w = sw[b * P + rem]
+        for ch in range(C):
+            i = (b * C + ch) * P + rem
+            out[i] = w * sparse[i] + (dtype(1.0) - w) * x[i]
 
     @wp.kernel(module="unique", enable_backward=False)
-    def forward_step(S: wp.array4d(dtype=dtype), s_slot: int, x0: wp.array4d(dtype=dtype),
-                     aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
-                     sw: wp.array4d(dtype=dtype), out: wp.array4d(dtype=dtype), o_slot: int, d: int,
+    def forward_step(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                     conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                     out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
                      do_blend: int, derived: int, current: int, has_conf: int):
-        # S and out hold states in batch-major slots ([slot*B + b]), so that a chain of steps
-        # through the saved-states buffer changes two ints per launch, not two arrays.
-        b0, r, col = wp.tid()
-        B = aff.shape[0]
-        b = b0
-        sb = s_slot * B + b0
-        H = aff.shape[2]
-        W = aff.shape[3]
-        for ch in range(x0.shape[1]):
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
+        s_base = (s_slot * B + b) * C * P
+        o_base = (o_slot * B + b) * C * P
+        a_base = b * K * P + rem
+        q_base = b * P
+        for ch in range(C):
             wsum = dtype(0.0)
             acc = dtype(0.0)
+            sc = s_base + ch * P
             for n in range(NB):
                 p = window_pos(n, kk)
-                rr = r + (p // k - k // 2) * d
-                cc = col + (p % k - k // 2) * d
+                rr = r + (p // k - half) * d
+                cc = col + (p % k - half) * d
                 a_ch = n
                 if derived == 0:
                     a_ch = p
-                a = aff[b, a_ch, r, col]
+                a = aff[a_base + a_ch * P]
                 inside = rr >= 0 and rr < H and cc >= 0 and cc < W
                 if inside or zeros == 0:
-                    rs = clampi(rr, H)
-                    cs = clampi(cc, W)
+                    nb = clampi(rr, H) * W + clampi(cc, W)
                     w = a
                     if has_conf != 0:
-                        w = a * conf[b, 0, rs, cs]
+                        w = a * conf[q_base + nb]
                     wsum += w
-                    acc += w * S[sb, ch, rs, cs]
+                    acc += w * S[sc + nb]
                 elif has_conf == 0:
                     wsum += a  # outside with zero padding: no value, the weight stays
             wc = dtype(1.0) - wsum
             if derived == 0:
-                wc = aff[b, kk // 2, r, col]
-            y = x0[b, ch, r, col]
+                wc = aff[a_base + centre * P]
+            y = x0[(b * C + ch) * P + rem]
             if current != 0:
-                y = S[sb, ch, r, col]
+                y = S[sc + rem]
             v = wc * y + acc
             if do_blend != 0:
-                w = sw[b, 0, r, col]
-                v = w * sparse[b, ch, r, col] + (dtype(1.0) - w) * v
-            out[o_slot * B + b, ch, r, col] = v
+                w = sw[b * P + rem]
+                v = w * sparse[(b * C + ch) * P + rem] + (dtype(1.0) - w) * v
+            out[o_base + ch * P + rem] = v
 
     @wp.kernel(module="unique", enable_backward=False)
-    def centre_weight(aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), wc_out: wp.array4d(dtype=dtype),
-                      d: int, derived: int, has_conf: int):
-        b, r, col = wp.tid()
-        H = aff.shape[2]
-        W = aff.shape[3]
+    def centre_weight(aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), wc_out: wp.array(dtype=dtype),
+                      H: int, W: int, K: int, d: int, derived: int, has_conf: int):
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
+        a_base = b * K * P + rem
         if derived == 0:
-            wc_out[b, 0, r, col] = aff[b, kk // 2, r, col]
+            wc_out[tid] = aff[a_base + centre * P]
             return
         wsum = dtype(0.0)
         for n in range(NB):
             p = window_pos(n, kk)
-            rr = r + (p // k - k // 2) * d
-            cc = col + (p % k - k // 2) * d
-            a = aff[b, n, r, col]
+            rr = r + (p // k - half) * d
+            cc = col + (p % k - half) * d
+            a = aff[a_base + n * P]
             inside = rr >= 0 and rr < H and cc >= 0 and cc < W
             if has_conf == 0:
                 wsum += a
             elif inside or zeros == 0:
-                wsum += a * conf[b, 0, clampi(rr, H), clampi(cc, W)]
-        wc_out[b, 0, r, col] = dtype(1.0) - wsum
+                wsum += a * conf[b * P + clampi(rr, H) * W + clampi(cc, W)]
+        wc_out[tid] = dtype(1.0) - wsum
 
     @wp.kernel(module="unique", enable_backward=False)
-    def backward_step(gin: wp.array4d(dtype=dtype), gin_slot: int, wcp: wp.array4d(dtype=dtype),
-                      aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sw: wp.array4d(dtype=dtype),
-                      gout: wp.array4d(dtype=dtype), gout_slot: int, d: int, do_blend: int,
-                      derived: int, current: int, has_conf: int):
+    def backward_step(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
+                      aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                      gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                      do_blend: int, derived: int, current: int, has_conf: int):
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
-        # h = (1-sw) dL/dS_{t+1} when step t blends. gin/gout rows are batch-major slots:
-        # [slot*B + b] (the history of dL/dS keeps one slot per step).
-        b, r, col = wp.tid()
-        B = aff.shape[0]
-        H = aff.shape[2]
-        W = aff.shape[3]
-        gi = gin_slot * B + b
-        for ch in range(gin.shape[1]):
+        # h = (1-sw) dL/dS_{t+1} when step t blends.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
+        g_base = (gin_slot * B + b) * C * P
+        a_base = b * K * P
+        for ch in range(C):
+            gc = g_base + ch * P
             total = dtype(0.0)
             for n in range(NB):
                 p = window_pos(n, kk)
-                dy = (p // k - k // 2) * d
-                dx = (p % k - k // 2) * d
+                dy = (p // k - half) * d
+                dx = (p % k - half) * d
                 a_ch = n
                 if derived == 0:
                     a_ch = p
@@ -164,78 +182,82 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                     ri = r - dy
                     ci = col - dx
                     if ri >= 0 and ri < H and ci >= 0 and ci < W:
-                        h = gin[gi, ch, ri, ci]
+                        src = ri * W + ci
+                        h = gin[gc + src]
                         if do_blend != 0:
-                            h = (dtype(1.0) - sw[b, 0, ri, ci]) * h
-                        total += aff[b, a_ch, ri, ci] * h
+                            h = (dtype(1.0) - sw[b * P + src]) * h
+                        total += aff[a_base + a_ch * P + src] * h
                 else:
                     for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
                         for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
-                            h = gin[gi, ch, ri, ci]
+                            src = ri * W + ci
+                            h = gin[gc + src]
                             if do_blend != 0:
-                                h = (dtype(1.0) - sw[b, 0, ri, ci]) * h
-                            total += aff[b, a_ch, ri, ci] * h
+                                h = (dtype(1.0) - sw[b * P + src]) * h
+                            total += aff[a_base + a_ch * P + src] * h
             v = total
             if has_conf != 0:
-                v = conf[b, 0, r, col] * total
+                v = conf[b * P + rem] * total
             if current != 0:
-                h = gin[gi, ch, r, col]
+                h = gin[gc + rem]
                 if do_blend != 0:
-                    h = (dtype(1.0) - sw[b, 0, r, col]) * h
-                v += wcp[b, 0, r, col] * h
-            gout[gout_slot * B + b, ch, r, col] = v
+                    h = (dtype(1.0) - sw[b * P + rem]) * h
+                v += wcp[b * P + rem] * h
+            gout[(gout_slot * B + b) * C * P + ch * P + rem] = v
 
     @wp.kernel(module="unique", enable_backward=False)
-    def accumulate(states: wp.array4d(dtype=dtype), hist: wp.array4d(dtype=dtype), x: wp.array4d(dtype=dtype),
-                   aff: wp.array4d(dtype=dtype), conf: wp.array4d(dtype=dtype), sparse: wp.array4d(dtype=dtype),
-                   sw: wp.array4d(dtype=dtype), wcp: wp.array4d(dtype=dtype), grad_x: wp.array4d(dtype=dtype),
-                   grad_aff: wp.array4d(dtype=dtype), E: wp.array4d(dtype=dtype), grad_sparse: wp.array4d(dtype=dtype),
-                   grad_sw: wp.array4d(dtype=dtype), T: int, d: int, has_sparse: int, inject_after: int,
-                   derived: int, current: int, has_conf: int):
+    def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), x: wp.array(dtype=dtype),
+                   aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
+                   sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
+                   grad_aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
+                   grad_sw: wp.array(dtype=dtype), T: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                   has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int):
         # Per pixel i, over all steps: G_n = sum_t sum_ch h_t S_t(nb_n), G_c = sum_t sum_ch h_t Y_t;
         # grad_sparse, grad_sparse_weight (x'_t recomputed), the initial-centre and pre-blend
         # terms of grad_x; grad_affinity = E_n q_n with E_n = G_n - G_c (derived centre).
-        # hist[t*B + b] = dL/dS_{t+1}.
-        b, r, col = wp.tid()
-        B = aff.shape[0]
-        C = x.shape[1]
-        H = aff.shape[2]
-        W = aff.shape[3]
+        # hist slot t holds dL/dS_{t+1}; states slot t holds S_t.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
         one = dtype(1.0)
+        a_base = b * K * P + rem
         w_s = dtype(0.0)
         if has_sparse != 0:
-            w_s = sw[b, 0, r, col]
-        wc = wcp[b, 0, r, col]
-        # G_c
+            w_s = sw[b * P + rem]
+        wc = wcp[b * P + rem]
         gc = dtype(0.0)
         for t in range(T):
             blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
             for ch in range(C):
-                h = hist[t * B + b, ch, r, col]
+                o = ((t * B + b) * C + ch) * P + rem
+                h = hist[o]
                 if blend_t:
                     h = (one - w_s) * h
-                y = x[b, ch, r, col]
+                y = x[(b * C + ch) * P + rem]
                 if current != 0:
-                    y = states[t * B + b, ch, r, col]
+                    y = states[o]
                 gc += h * y
         if derived == 0:
-            grad_aff[b, kk // 2, r, col] = gc
+            grad_aff[a_base + centre * P] = gc
         for n in range(NB):
             p = window_pos(n, kk)
-            rr = r + (p // k - k // 2) * d
-            cc = col + (p % k - k // 2) * d
+            rr = r + (p // k - half) * d
+            cc = col + (p % k - half) * d
             inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-            rs = clampi(rr, H)
-            cs = clampi(cc, W)
+            nb = clampi(rr, H) * W + clampi(cc, W)
             g = dtype(0.0)
             if inside or zeros == 0:
                 for t in range(T):
                     blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                     for ch in range(C):
-                        h = hist[t * B + b, ch, r, col]
+                        base = ((t * B + b) * C + ch) * P
+                        h = hist[base + rem]
                         if blend_t:
                             h = (one - w_s) * h
-                        g += h * states[t * B + b, ch, rs, cs]
+                        g += h * states[base + nb]
             e = g
             if derived != 0:
                 e = g - gc
@@ -243,71 +265,75 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             if has_conf != 0:
                 qn = dtype(0.0)
                 if inside or zeros == 0:
-                    qn = conf[b, 0, rs, cs]
-                E[b, n, r, col] = e
+                    qn = conf[b * P + nb]
+                E[(b * NB + n) * P + rem] = e
             a_ch = n
             if derived == 0:
                 a_ch = p
-            grad_aff[b, a_ch, r, col] = e * qn
+            grad_aff[a_base + a_ch * P] = e * qn
         # Sparse input, the initial centre and the pre-blend, per channel.
         pre_blend = has_sparse != 0 and inject_after == 0
         gw = dtype(0.0)
         for ch in range(C):
             gs = dtype(0.0)
             g0 = dtype(0.0)
+            xi = (b * C + ch) * P + rem
             for t in range(T):
                 blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
-                g = hist[t * B + b, ch, r, col]
+                base = ((t * B + b) * C + ch) * P
+                g = hist[base + rem]
                 h = g
                 if blend_t:
                     h = (one - w_s) * g
-                y = x[b, ch, r, col]
-                if current != 0:
-                    y = states[t * B + b, ch, r, col]
                 if current == 0:
                     g0 += wc * h
                 if blend_t:
+                    y = x[xi]
+                    if current != 0:
+                        y = states[base + rem]
                     xp = wc * y
                     for n in range(NB):
                         p = window_pos(n, kk)
-                        rr = r + (p // k - k // 2) * d
-                        cc = col + (p % k - k // 2) * d
+                        rr = r + (p // k - half) * d
+                        cc = col + (p % k - half) * d
                         inside = rr >= 0 and rr < H and cc >= 0 and cc < W
                         if inside or zeros == 0:
-                            rs = clampi(rr, H)
-                            cs = clampi(cc, W)
+                            nb = clampi(rr, H) * W + clampi(cc, W)
                             a_ch = n
                             if derived == 0:
                                 a_ch = p
-                            w = aff[b, a_ch, r, col]
+                            w = aff[a_base + a_ch * P]
                             if has_conf != 0:
-                                w = w * conf[b, 0, rs, cs]
-                            xp += w * states[t * B + b, ch, rs, cs]
+                                w = w * conf[b * P + nb]
+                            xp += w * states[base + nb]
                     gs += w_s * g
-                    gw += (sparse[b, ch, r, col] - xp) * g
-            gS0 = grad_x[b, ch, r, col]
+                    gw += (sparse[xi] - xp) * g
+            gS0 = grad_x[xi]
             gx = gS0
             if pre_blend:
                 gs += w_s * gS0
-                gw += (sparse[b, ch, r, col] - x[b, ch, r, col]) * gS0
+                gw += (sparse[xi] - x[xi]) * gS0
                 gx = (one - w_s) * gS0
-            grad_x[b, ch, r, col] = gx + g0
+            grad_x[xi] = gx + g0
             if has_sparse != 0:
-                grad_sparse[b, ch, r, col] = gs
+                grad_sparse[xi] = gs
         if has_sparse != 0:
-            grad_sw[b, 0, r, col] = gw
+            grad_sw[b * P + rem] = gw
 
     @wp.kernel(module="unique", enable_backward=False)
-    def confidence_grad(aff: wp.array4d(dtype=dtype), E: wp.array4d(dtype=dtype), grad_conf: wp.array4d(dtype=dtype),
-                        d: int, derived: int):
-        b, r, col = wp.tid()
-        H = aff.shape[2]
-        W = aff.shape[3]
+    def confidence_grad(aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_conf: wp.array(dtype=dtype),
+                        H: int, W: int, K: int, d: int, derived: int):
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
         total = dtype(0.0)
         for n in range(NB):
             p = window_pos(n, kk)
-            dy = (p // k - k // 2) * d
-            dx = (p % k - k // 2) * d
+            dy = (p // k - half) * d
+            dx = (p % k - half) * d
             a_ch = n
             if derived == 0:
                 a_ch = p
@@ -315,12 +341,14 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                 ri = r - dy
                 ci = col - dx
                 if ri >= 0 and ri < H and ci >= 0 and ci < W:
-                    total += aff[b, a_ch, ri, ci] * E[b, n, ri, ci]
+                    src = ri * W + ci
+                    total += aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src]
             else:
                 for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
                     for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
-                        total += aff[b, a_ch, ri, ci] * E[b, n, ri, ci]
-        grad_conf[b, 0, r, col] = total
+                        src = ri * W + ci
+                        total += aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src]
+        grad_conf[tid] = total
 
     return {
         "blend": blend,
