@@ -95,8 +95,9 @@ def _bench(args: argparse.Namespace) -> int:
     results = run_comparison(workloads=args.workloads, impls=impls, modes=args.modes, batch=args.batch,
                              height=args.height, width=args.width, device=args.device, repeat=args.repeat,
                              warmup=args.warmup, progress=not args.quiet)
+    fewer = "; the eager reference gets a third as many" if device.type == "cpu" else ""
     title = (f"B={args.batch} {args.width}x{args.height} fp32 on {machine_description(device)}\n"
-             f"(median of {args.repeat} runs; the eager reference gets a third as many)")
+             f"(median of {args.repeat} runs{fewer})")
     print(format_table(results, title))
     from . import warp_backend
 

@@ -6,7 +6,8 @@ Warp's CPU device (serial: for testing and machines without a compiler, not for 
 
 Warp is imported, initialised and its kernels compiled only on first use, never by
 ``import sspn_ops``; Warp's kernel cache (~/.cache/warp) keeps compiled modules across
-processes. ``first_call_seconds()`` reports how long each (dtype, device) took the first time.
+processes. ``first_call_seconds()`` reports how long the first call of each (dtype, device,
+kernel configuration) took, kernel build or cache load included.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ IMPORT_ERROR: Optional[str] = None if importlib.util.find_spec("warp") else (
 )
 
 _FIRST_CALL: dict = {}
-# Recorded launches per thread, keyed by (kernel, dtype, device, dims): replaying one with new
+# Recorded launches per thread, keyed by (kernel, device, launch size): replaying one with new
 # parameters costs a few microseconds of Python instead of the ~20 of a full wp.launch, which
 # matters because a propagation is a chain of short kernels (README, "GPU").
 _RECORDED = threading.local()
@@ -58,7 +59,7 @@ class _Launcher:
         self.k = kernels(self.dtype, *config)
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
-        self.dummy = like.new_zeros(1)
+        self.dummy = _dummy(like)
 
     def arr(self, t: Optional[Tensor]):
         """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets)."""
@@ -85,9 +86,24 @@ class _Launcher:
 
     def done(self) -> None:
         if self.first:
-            if self.device.is_cuda:
-                torch.cuda.current_stream().synchronize()  # only on the very first call: timing
+            # Only on a configuration's very first call, and never while a CUDA graph is being
+            # captured: wait for the kernels so that the reported time includes their build.
+            if self.device.is_cuda and not torch.cuda.is_current_stream_capturing():
+                torch.cuda.current_stream().synchronize()
             _FIRST_CALL[self.key] = time.perf_counter() - self.t0
+
+
+_DUMMIES: dict = {}
+
+
+def _dummy(like: Tensor) -> Tensor:
+    """A 1-element stand-in for absent optional inputs, made once per device and dtype (making
+    it per call would be one more kernel launch per call)."""
+    key = (like.device, like.dtype)
+    t = _DUMMIES.get(key)
+    if t is None:
+        t = _DUMMIES[key] = torch.zeros(1, device=like.device, dtype=like.dtype)
+    return t
 
 
 def first_call_seconds() -> dict:
