@@ -1,0 +1,49 @@
+"""The original CSPN (Cheng, Wang, Yang) on sspn_ops.
+
+CSPN's guidance is in scatter form: 8 channels per pixel, in the order lt, t, rt, l, r, lb, b, rb
+(the 3x3 window row-major without its centre), channel j being what the pixel sends towards
+its neighbour at offset off_j. The weights are normalised at the *target* pixel by the sum of
+the absolute values it receives, and the centre term is (1 - that sum of weights) times h0.
+Sparse depth replaces the estimate after every step; 24 steps; zero padding.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..propagate import dilated_propagate
+
+
+def scatter_to_gather(guidance: Tensor) -> Tensor:
+    """(B,8,H,W) scatter-form guidance -> (B,8,H,W) gather-form weights, zero outside the image.
+
+    Gather weight n of pixel p (neighbour at off_n) is what the neighbour p + off_n sends
+    towards -off_n, its channel 7 - n.
+    """
+    if guidance.dim() != 4 or guidance.shape[1] != 8:
+        raise ValueError(f"guidance must be (B,8,H,W), got shape {tuple(guidance.shape)}")
+    H, W = guidance.shape[-2:]
+    padded = F.pad(guidance, (1, 1, 1, 1))
+    out = []
+    for n in range(8):
+        p = n if n < 4 else n + 1
+        dy, dx = p // 3 - 1, p % 3 - 1
+        out.append(padded[:, 7 - n, 1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W])
+    return torch.stack(out, dim=1)
+
+
+def normalize_at_target(gathered: Tensor) -> Tensor:
+    """Divides the 8 gather weights of each pixel by the sum of their absolute values."""
+    return gathered / gathered.abs().sum(1, keepdim=True)
+
+
+def cspn_propagate(guidance: Tensor, h0: Tensor, sparse: Optional[Tensor] = None, mask: Optional[Tensor] = None, *,
+                   iterations: int = 24, backend: Optional[str] = None) -> Tensor:
+    """CSPN from scatter-form guidance (B,8,H,W): `iterations` steps from h0 (B,1,H,W), centre
+    (1 - sum) * h0, sparse replaced where ``mask`` is 1 after every step."""
+    weights = normalize_at_target(scatter_to_gather(guidance))
+    return dilated_propagate(h0, weights, iterations=iterations, center="initial", sparse=sparse, sparse_weight=mask,
+                             backend=backend)
