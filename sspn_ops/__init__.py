@@ -8,6 +8,7 @@ Importing this package loads the compiled CPU extension if it is built and compi
 from . import nn, reference
 from .affinity import normalize_affinity
 from .backends import available_backends
+from .deformable import deformable_propagate
 from .propagate import dilated_propagate
 from .schedule import coarse_to_fine_propagate, pool_sparse
 
@@ -16,6 +17,7 @@ __version__ = "0.1.0"
 __all__ = [
     "available_backends",
     "coarse_to_fine_propagate",
+    "deformable_propagate",
     "dilated_propagate",
     "nn",
     "normalize_affinity",

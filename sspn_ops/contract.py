@@ -114,3 +114,42 @@ def check_propagate_args(
 def check_dtype_supported(x: Tensor) -> None:
     if x.dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
         raise TypeError(f"x has dtype {x.dtype}, expected float16, bfloat16, float32 or float64")
+
+
+def check_deformable_args(
+    x: Tensor,
+    affinity: Tensor,
+    offset: Tensor,
+    *,
+    kernel_size: int,
+    dilation: int,
+    iterations: int,
+    sparse: Optional[Tensor],
+    sparse_weight: Optional[Tensor],
+    inject: str,
+) -> None:
+    """Validates a ``deformable_propagate`` call with the same messages as dilated_propagate's."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"x must have a floating-point dtype, got {x.dtype}")
+    if x.dim() != 4:
+        raise ValueError(f"x must be 4-D (B,C,H,W), got shape {tuple(x.shape)}")
+    check_kernel_size(kernel_size)
+    check_int("dilation", dilation, 1)
+    check_int("iterations", iterations, 0)
+    check_choice("inject", inject, INJECTS)
+    B, C, H, W = x.shape
+    kk = kernel_size * kernel_size
+    for name, t, channels, doc in (("affinity", affinity, kk, "(B,k*k,H,W)"), ("offset", offset, 2 * kk, "(B,2*k*k,H,W)")):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if t.dim() != 4:
+            raise ValueError(f"{name} must be 4-D {doc}, got shape {tuple(t.shape)}")
+        _check_tensor(name, t, x, (B, channels, H, W))
+    if (sparse is None) != (sparse_weight is None):
+        given, missing = ("sparse", "sparse_weight") if sparse is not None else ("sparse_weight", "sparse")
+        raise ValueError(f"{given} was given without {missing}: pass both or neither")
+    if sparse is not None:
+        _check_tensor("sparse", sparse, x, (B, C, H, W))
+        _check_tensor("sparse_weight", sparse_weight, x, (B, 1, H, W))

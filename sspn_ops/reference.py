@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .contract import check_propagate_args
+from .contract import check_deformable_args, check_propagate_args
 
 
 def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tensor:
@@ -77,5 +77,66 @@ def dilated_propagate(
         y = state if center == "current" else x
         state = w_c * y + (a.unsqueeze(1) * v).sum(2)
         if sparse is not None and (inject == "after" or t + 1 < iterations):
+            state = blend(state)
+    return state if iterations > 0 else x.clone()
+
+
+def bilinear_zero(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
+    """Samples x (B,C,H,W) at fractional positions py, px (B,H,W), DCN's rule: each of the four
+    corners outside the image contributes 0 (so a point at or beyond -1 or H/W reads 0)."""
+    B, C, H, W = x.shape
+    y0, x0 = torch.floor(py), torch.floor(px)
+    ly, lx = py - y0, px - x0
+    flat = x.reshape(B, C, H * W)
+    out = x.new_zeros(B, C, H, W)
+    for dy, wy in ((0, 1 - ly), (1, ly)):
+        for dx, wx in ((0, 1 - lx), (1, lx)):
+            yy, xx = y0 + dy, x0 + dx
+            valid = (yy >= 0) & (yy <= H - 1) & (xx >= 0) & (xx <= W - 1)
+            idx = (yy.clamp(0, H - 1) * W + xx.clamp(0, W - 1)).long().reshape(B, 1, H * W).expand(B, C, H * W)
+            v = flat.gather(2, idx).view(B, C, H, W)
+            out = out + v * (wy * wx * valid.to(x.dtype)).unsqueeze(1)
+    return out
+
+
+def deformable_propagate(
+    x: Tensor,
+    affinity: Tensor,
+    offset: Tensor,
+    *,
+    kernel_size: int = 3,
+    dilation: int = 1,
+    iterations: int = 1,
+    sparse: Optional[Tensor] = None,
+    sparse_weight: Optional[Tensor] = None,
+    inject: str = "before",
+) -> Tensor:
+    """Reference NLSPN-style propagation at learned offsets; see sspn_ops.deformable_propagate.
+
+    Per step: x'(p) = sum_n affinity_n(p) * bilinear(x_t, p + p_n + offset_n(p)) over the k*k
+    window (centre included), p_n = ((u - k//2)·d, (v - k//2)·d) row-major; offset (B,2k²,H,W)
+    holds (dy, dx) per window position (DCN layout). Sparse blending as dilated_propagate.
+    """
+    check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
+                          sparse=sparse, sparse_weight=sparse_weight, inject=inject)
+    B, C, H, W = x.shape
+    k, kk = kernel_size, kernel_size * kernel_size
+    rows = torch.arange(H, device=x.device, dtype=x.dtype).view(1, H, 1).expand(B, H, W)
+    cols = torch.arange(W, device=x.device, dtype=x.dtype).view(1, 1, W).expand(B, H, W)
+
+    def blend(t: Tensor) -> Tensor:
+        return sparse_weight * sparse + (1 - sparse_weight) * t
+
+    state = x
+    for t in range(iterations):
+        if sparse is not None and (inject == "before"):
+            state = blend(state)
+        out = x.new_zeros(B, C, H, W)
+        for n in range(kk):
+            py = rows + (n // k - k // 2) * dilation + offset[:, 2 * n]
+            px = cols + (n % k - k // 2) * dilation + offset[:, 2 * n + 1]
+            out = out + affinity[:, n : n + 1] * bilinear_zero(state, py, px)
+        state = out
+        if sparse is not None and inject == "after":
             state = blend(state)
     return state if iterations > 0 else x.clone()

@@ -1,0 +1,53 @@
+"""``deformable_propagate``: NLSPN-style propagation at learned offsets (issue 4, in progress).
+
+Only the reference backend implements it so far; the fused CPU and Warp kernels come next, and
+asking for them says so.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+from torch import Tensor
+
+from . import reference
+from .backends import BACKENDS
+
+IMPLEMENTED = ("reference",)
+
+
+def deformable_propagate(
+    x: Tensor,
+    affinity: Tensor,
+    offset: Tensor,
+    *,
+    kernel_size: int = 3,
+    dilation: int = 1,
+    iterations: int = 1,
+    sparse: Optional[Tensor] = None,
+    sparse_weight: Optional[Tensor] = None,
+    inject: str = "before",
+    backend: Optional[str] = None,
+) -> Tensor:
+    """Propagation at learned offsets, as NLSPN's deformable-convolution step.
+
+    Args:
+        x: (B,C,H,W) initial state.
+        affinity: (B,k*k,H,W) weight of each window position, centre included.
+        offset: (B,2*k*k,H,W) learned (dy, dx) per window position, row-major (DCN layout);
+            samples are bilinear and a corner outside the image contributes 0 (DCN's rule).
+        kernel_size, dilation, iterations: as dilated_propagate.
+        sparse, sparse_weight: (B,C,H,W), (B,1,H,W) or both None; blended "before" each step
+            (NLSPN's preserve_input, not after the last) or "after" each step.
+        backend: None or "reference" (the only one so far).
+
+    Returns:
+        (B,C,H,W), differentiable in x, affinity, offset, sparse and sparse_weight.
+    """
+    if backend is not None and not isinstance(backend, str):
+        raise TypeError(f"backend must be a string or None, got {backend!r} of type {type(backend).__name__}")
+    if backend is not None and backend not in IMPLEMENTED:
+        if backend in BACKENDS:
+            raise ValueError(f"backend {backend!r} does not implement deformable_propagate yet; use one of {IMPLEMENTED}")
+        raise ValueError(f"backend must be one of {tuple(BACKENDS)} or None, got {backend!r}")
+    return reference.deformable_propagate(x, affinity, offset, kernel_size=kernel_size, dilation=dilation,
+                                          iterations=iterations, sparse=sparse, sparse_weight=sparse_weight, inject=inject)

@@ -1,0 +1,104 @@
+"""deformable_propagate (reference backend so far) against a per-sample loop with DCN's rule."""
+import math
+
+import pytest
+import torch
+
+from sspn_ops import deformable_propagate, dilated_propagate
+
+
+def _bilinear_dcn(img, y, x):
+    """torchvision deform_conv2d's bilinear sample of a (H,W) image: 0 when the point is at or
+    beyond -1 or H (W); otherwise the corners inside the image, weighted."""
+    H, W = img.shape
+    if y <= -1 or y >= H or x <= -1 or x >= W:
+        return 0.0
+    y0, x0 = math.floor(y), math.floor(x)
+    ly, lx = y - y0, x - x0
+    total = 0.0
+    for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
+        for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
+            if 0 <= yy < H and 0 <= xx < W:
+                total += wy * wx * float(img[yy, xx])
+    return total
+
+
+def _loop(x, aff, off, k, d, steps, sparse=None, sw=None, inject="before"):
+    B, C, H, W = x.shape
+    state = x.clone()
+    for t in range(steps):
+        if sparse is not None and inject == "before":
+            state = sw * sparse + (1 - sw) * state
+        new = torch.zeros_like(state)
+        for b in range(B):
+            for c in range(C):
+                for r in range(H):
+                    for col in range(W):
+                        s = 0.0
+                        for n in range(k * k):
+                            py = r + (n // k - k // 2) * d + float(off[b, 2 * n, r, col])
+                            px = col + (n % k - k // 2) * d + float(off[b, 2 * n + 1, r, col])
+                            s += float(aff[b, n, r, col]) * _bilinear_dcn(state[b, c], py, px)
+                        new[b, c, r, col] = s
+        state = new
+        if sparse is not None and inject == "after":
+            state = sw * sparse + (1 - sw) * state
+    return state
+
+
+def _inputs(k, B=2, C=1, H=5, W=6, seed=0, scale=1.5):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, C, H, W, generator=g, dtype=torch.float64)
+    aff = torch.rand(B, k * k, H, W, generator=g, dtype=torch.float64) / (k * k)
+    off = scale * torch.randn(B, 2 * k * k, H, W, generator=g, dtype=torch.float64)
+    sw = (torch.rand(B, 1, H, W, generator=g, dtype=torch.float64) < 0.3).double()
+    sparse = torch.randn(B, C, H, W, generator=g, dtype=torch.float64)
+    return x, aff, off, sparse, sw
+
+
+@pytest.mark.parametrize("k,d,inject", [(3, 1, "before"), (3, 2, "after"), (5, 1, "before")])
+def test_matches_the_per_sample_loop(k, d, inject):
+    x, aff, off, sparse, sw = _inputs(k)
+    got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=2, sparse=sparse, sparse_weight=sw, inject=inject)
+    torch.testing.assert_close(got, _loop(x, aff, off, k, d, 2, sparse, sw, inject), rtol=0, atol=1e-12)
+
+
+def test_samples_far_outside_and_exactly_on_the_border_read_zero():
+    x, aff, off, _, _ = _inputs(3, B=1, H=4, W=4)
+    off = off * 0
+    off[:, 0::2] = -1.0 - torch.arange(4, dtype=torch.float64).view(1, 1, 4, 1)  # lands on y = -1 - ... for row 0
+    got = deformable_propagate(x, aff, off, iterations=1)
+    torch.testing.assert_close(got, _loop(x, aff, off, 3, 1, 1), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [3, 5])
+def test_zero_offsets_equal_dilated_propagation_with_given_centre(k):
+    x, aff, off, sparse, sw = _inputs(k, H=9, W=7)
+    got = deformable_propagate(x, aff, off * 0, kernel_size=k, dilation=2, iterations=3)
+    want = dilated_propagate(x, aff, kernel_size=k, dilation=2, iterations=3, backend="reference")
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+
+
+def test_gradients_to_x_affinity_and_offset():
+    x, aff, off, sparse, sw = _inputs(3, B=1, H=4, W=4, scale=0.3)
+    # Keep samples away from integer positions, where bilinear weights are not differentiable.
+    off = off + 0.25
+    ts = [t.requires_grad_() for t in (x, aff, off, sparse)]
+    assert torch.autograd.gradcheck(
+        lambda x_, a_, o_, s_: deformable_propagate(x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw), ts)
+
+
+@pytest.mark.parametrize("kwargs,exc,match", [
+    (dict(offset=torch.zeros(1, 17, 4, 4)), ValueError, r"offset has shape \(1, 17, 4, 4\), expected \(1, 18, 4, 4\)"),
+    (dict(affinity=torch.zeros(1, 8, 4, 4)), ValueError, r"affinity has shape \(1, 8, 4, 4\), expected \(1, 9, 4, 4\)"),
+    (dict(inject="never"), ValueError, r"inject must be one of \('after', 'before'\), got 'never'"),
+    (dict(backend="cpu"), ValueError, r"backend 'cpu' does not implement deformable_propagate yet"),
+    (dict(backend="tpu"), ValueError, r"backend must be one of .* got 'tpu'"),
+    (dict(kernel_size=4), ValueError, r"kernel_size must be odd"),
+])
+def test_bad_input(kwargs, exc, match):
+    args = dict(x=torch.zeros(1, 1, 4, 4), affinity=torch.zeros(1, 9, 4, 4), offset=torch.zeros(1, 18, 4, 4))
+    args.update(kwargs)
+    x, a, o = args.pop("x"), args.pop("affinity"), args.pop("offset")
+    with pytest.raises(exc, match=match):
+        deformable_propagate(x, a, o, **args)
