@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -115,3 +116,19 @@ EDGE_CASES = [
 def fast_backends(device_type: str = "cpu") -> list[str]:
     """Every backend other than the reference that runs on `device_type` here."""
     return [n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None and b.runs_on(device_type)]
+
+
+def bilinear_dcn(img, y, x):
+    """torchvision deform_conv2d's bilinear sample of a (H,W) image: 0 when the point is at or
+    beyond -1 or H (W); otherwise the corners inside the image, weighted."""
+    H, W = img.shape
+    if y <= -1 or y >= H or x <= -1 or x >= W:
+        return 0.0
+    y0, x0 = math.floor(y), math.floor(x)
+    ly, lx = y - y0, x - x0
+    total = 0.0
+    for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
+        for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
+            if 0 <= yy < H and 0 <= xx < W:
+                total += wy * wx * float(img[yy, xx])
+    return total

@@ -1,26 +1,9 @@
 """deformable_propagate (reference backend so far) against a per-sample loop with DCN's rule."""
-import math
-
 import pytest
 import torch
 
+from propagate_cases import bilinear_dcn as _bilinear_dcn
 from sspn_ops import deformable_propagate, dilated_propagate
-
-
-def _bilinear_dcn(img, y, x):
-    """torchvision deform_conv2d's bilinear sample of a (H,W) image: 0 when the point is at or
-    beyond -1 or H (W); otherwise the corners inside the image, weighted."""
-    H, W = img.shape
-    if y <= -1 or y >= H or x <= -1 or x >= W:
-        return 0.0
-    y0, x0 = math.floor(y), math.floor(x)
-    ly, lx = y - y0, x - x0
-    total = 0.0
-    for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
-        for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
-            if 0 <= yy < H and 0 <= xx < W:
-                total += wy * wx * float(img[yy, xx])
-    return total
 
 
 def _loop(x, aff, off, k, d, steps, sparse=None, sw=None, inject="before"):

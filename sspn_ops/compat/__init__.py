@@ -5,9 +5,9 @@
 - ``sspn_ops.compat.cspn``: the original CSPN's scatter-form guidance (``scatter_to_gather``,
   ``cspn_propagate``).
 - ``sspn_ops.compat.bpnet``: BP-Net-style abs-sum normalisation with its 1e-6.
-
-NLSPN and CompletionFormer adapters need ``deformable_propagate`` (issue 4) and are not here yet.
+- ``sspn_ops.compat.nlspn``: NLSPN's propagation module (``NLSPNPropagation``, checkpoint
+  compatible) and CompletionFormer's flavour, on ``deformable_propagate``.
 """
-from . import bpnet, cspn, penet
+from . import bpnet, cspn, nlspn, penet
 
-__all__ = ["bpnet", "cspn", "penet"]
+__all__ = ["bpnet", "cspn", "nlspn", "penet"]
