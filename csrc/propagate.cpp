@@ -161,6 +161,18 @@ void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T*
   }
 }
 
+// Runs fn(band) for every band of every image, the bands spread over the threads.
+template <typename Fn>
+void for_each_band(const Geometry& g, int64_t bpi, int64_t band_rows, int num_threads, Fn&& fn) {
+  parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
+    for (int64_t item = begin; item < end; ++item) {
+      Band band{item / bpi, (item % bpi) * band_rows, 0};
+      band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
+      if (band.r0 < band.r1) fn(band);
+    }
+  });
+}
+
 // The sizes of the fused groups that cover `steps` steps, in order.
 inline std::vector<int> plan_groups(const Geometry& g, int64_t dd, int64_t band_rows, int steps,
                                     size_t elem, int planes) {
@@ -459,24 +471,19 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
     else if (buf.states) dst = buf.states + t_end * n;
     else dst = ((groups.size() - 1 - gi) % 2 == 0) ? buf.out : static_cast<T*>(spare->data());
     const int t0 = done;
-    parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
-      for (int64_t item = begin; item < end; ++item) {
-        Band band{item / bpi, (item % bpi) * band_rows, 0};
-        band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
-        if (band.r0 >= band.r1) continue;
-        const int64_t bo = band.b * g.C * g.P;
-        sweep_band<T>(g, band, m, dd, S + bo, dst + bo,
-                      [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
-                        const int t = t0 + j;
-                        forward_row(g, buf, band.b, r, in, out, stride, g.blends(t, cfg.inject));
-                        // Intermediate states the backward needs: own rows only.
-                        if (buf.states && own && j + 1 < m) {
-                          for (int64_t ch = 0; ch < g.C; ++ch)
-                            std::copy(out + ch * stride, out + ch * stride + g.W,
-                                      buf.states + (t + 1) * n + bo + ch * g.P + r * g.W);
-                        }
-                      });
-      }
+    for_each_band(g, bpi, band_rows, num_threads, [&](const Band& band) {
+      const int64_t bo = band.b * g.C * g.P;
+      sweep_band<T>(g, band, m, dd, S + bo, dst + bo,
+                    [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
+                      const int t = t0 + j;
+                      forward_row(g, buf, band.b, r, in, out, stride, g.blends(t, cfg.inject));
+                      // Intermediate states the backward needs: own rows only.
+                      if (buf.states && own && j + 1 < m) {
+                        for (int64_t ch = 0; ch < g.C; ++ch)
+                          std::copy(out + ch * stride, out + ch * stride + g.W,
+                                    buf.states + (t + 1) * n + bo + ch * g.P + r * g.W);
+                      }
+                    });
     });
     S = dst;
     done = t_end;
@@ -1016,25 +1023,19 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
     const int t_hi = T_ - 1 - done;
     const T* gin = gS(t_hi + 1);
     T* gout = gS(t_hi - m + 1);
-    parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
-      for (int64_t item = begin; item < end; ++item) {
-        Band band{item / bpi, (item % bpi) * band_rows, 0};
-        band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
-        if (band.r0 >= band.r1) continue;
-        const int64_t bo = band.b * g.C * g.P;
-        sweep_band<T>(g, band, m, dd, gin + bo, gout + bo,
-                      [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
-                        const int t = t_hi - j;
-                        gather_row(g, buf, static_cast<T*>(wc_plane->data()), band.b, r, in, out, stride,
-                                   g.blends(t, cfg.inject));
-                        if (own && j + 1 < m) {
-                          T* keep = gS(t) + bo;
-                          for (int64_t ch = 0; ch < g.C; ++ch)
-                            std::copy(out + ch * stride, out + ch * stride + g.W,
-                                      keep + ch * g.P + r * g.W);
-                        }
-                      });
-      }
+    for_each_band(g, bpi, band_rows, num_threads, [&](const Band& band) {
+      const int64_t bo = band.b * g.C * g.P;
+      sweep_band<T>(g, band, m, dd, gin + bo, gout + bo,
+                    [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
+                      const int t = t_hi - j;
+                      gather_row(g, buf, static_cast<T*>(wc_plane->data()), band.b, r, in, out, stride,
+                                 g.blends(t, cfg.inject));
+                      if (own && j + 1 < m) {
+                        T* keep = gS(t) + bo;
+                        for (int64_t ch = 0; ch < g.C; ++ch)
+                          std::copy(out + ch * stride, out + ch * stride + g.W, keep + ch * g.P + r * g.W);
+                      }
+                    });
     });
     done += m;
   }

@@ -66,6 +66,25 @@ def _shape_doc(name: str) -> str:
     return {"confidence": "(B,1,H,W)", "sparse_weight": "(B,1,H,W)", "sparse": "(B,C,H,W)"}.get(name, "")
 
 
+def _check_x(x: object) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"x must have a floating-point dtype, got {x.dtype}")
+    if x.dim() != 4:
+        raise ValueError(f"x must be 4-D (B,C,H,W), got shape {tuple(x.shape)}")
+
+
+def _check_sparse_pair(x: Tensor, sparse: Optional[Tensor], sparse_weight: Optional[Tensor]) -> None:
+    if (sparse is None) != (sparse_weight is None):
+        given, missing = ("sparse", "sparse_weight") if sparse is not None else ("sparse_weight", "sparse")
+        raise ValueError(f"{given} was given without {missing}: pass both or neither")
+    if sparse is not None:
+        B, C, H, W = x.shape
+        _check_tensor("sparse", sparse, x, (B, C, H, W))
+        _check_tensor("sparse_weight", sparse_weight, x, (B, 1, H, W))
+
+
 def check_propagate_args(
     x: Tensor,
     affinity: Tensor,
@@ -81,12 +100,7 @@ def check_propagate_args(
     inject: str,
 ) -> None:
     """Validates a ``dilated_propagate`` call; raises TypeError or ValueError naming the culprit."""
-    if not isinstance(x, Tensor):
-        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"x must have a floating-point dtype, got {x.dtype}")
-    if x.dim() != 4:
-        raise ValueError(f"x must be 4-D (B,C,H,W), got shape {tuple(x.shape)}")
+    _check_x(x)
     check_options(kernel_size=kernel_size, dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
     if not isinstance(affinity, Tensor):
         raise TypeError(f"affinity must be a torch.Tensor, got {type(affinity).__name__}")
@@ -103,12 +117,7 @@ def check_propagate_args(
     _check_tensor("affinity", affinity, x, (B, K, H, W))
     if confidence is not None:
         _check_tensor("confidence", confidence, x, (B, 1, H, W))
-    if (sparse is None) != (sparse_weight is None):
-        given, missing = ("sparse", "sparse_weight") if sparse is not None else ("sparse_weight", "sparse")
-        raise ValueError(f"{given} was given without {missing}: pass both or neither")
-    if sparse is not None:
-        _check_tensor("sparse", sparse, x, (B, C, H, W))
-        _check_tensor("sparse_weight", sparse_weight, x, (B, 1, H, W))
+    _check_sparse_pair(x, sparse, sparse_weight)
 
 
 def check_dtype_supported(x: Tensor) -> None:
@@ -129,12 +138,7 @@ def check_deformable_args(
     inject: str,
 ) -> None:
     """Validates a ``deformable_propagate`` call with the same messages as dilated_propagate's."""
-    if not isinstance(x, Tensor):
-        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"x must have a floating-point dtype, got {x.dtype}")
-    if x.dim() != 4:
-        raise ValueError(f"x must be 4-D (B,C,H,W), got shape {tuple(x.shape)}")
+    _check_x(x)
     check_kernel_size(kernel_size)
     check_int("dilation", dilation, 1)
     check_int("iterations", iterations, 0)
@@ -147,9 +151,4 @@ def check_deformable_args(
         if t.dim() != 4:
             raise ValueError(f"{name} must be 4-D {doc}, got shape {tuple(t.shape)}")
         _check_tensor(name, t, x, (B, channels, H, W))
-    if (sparse is None) != (sparse_weight is None):
-        given, missing = ("sparse", "sparse_weight") if sparse is not None else ("sparse_weight", "sparse")
-        raise ValueError(f"{given} was given without {missing}: pass both or neither")
-    if sparse is not None:
-        _check_tensor("sparse", sparse, x, (B, C, H, W))
-        _check_tensor("sparse_weight", sparse_weight, x, (B, 1, H, W))
+    _check_sparse_pair(x, sparse, sparse_weight)
