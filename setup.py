@@ -20,7 +20,7 @@ if sys.platform.startswith("linux"):
 
 ext = Pybind11Extension(
     "sspn_ops._C",
-    sources=["python/bindings.cpp", "csrc/propagate.cpp", "csrc/parallel_for.cpp", "csrc/workspace.cpp"],
+    sources=["python/bindings.cpp", "csrc/propagate.cpp", "csrc/parallel_for.cpp", "csrc/workspace.cpp", "csrc/deformable.cpp"],
     include_dirs=["csrc"],
     cxx_std=17,
     extra_compile_args=compile_args,

@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "parallel_for.h"
+#include "deformable.h"
 #include "propagate.h"
 #include "workspace.h"
 
@@ -154,6 +155,77 @@ void backward(const py::array& grad_out, const py::array& x, const py::array& af
   sspn::propagate_backward<T>(cfg, buf, num_threads);
 }
 
+sspn::DeformableConfig deformable_config(const py::array& x, int kernel_size, int dilation, int iterations,
+                                         const std::string& inject, bool has_sparse) {
+  if (x.ndim() != 4)
+    throw py::value_error("x must be 4-D (B,C,H,W), got " + std::to_string(x.ndim()) + "-D");
+  sspn::DeformableConfig cfg;
+  cfg.batch = x.shape(0);
+  cfg.channels = x.shape(1);
+  cfg.height = x.shape(2);
+  cfg.width = x.shape(3);
+  cfg.kernel_size = kernel_size;
+  cfg.dilation = dilation;
+  cfg.iterations = iterations;
+  cfg.inject_before = parse_inject(inject) == sspn::Inject::Before;
+  cfg.has_sparse = has_sparse;
+  const std::string err = sspn::validate(cfg);
+  if (!err.empty()) throw py::value_error(err);
+  return cfg;
+}
+
+template <typename T>
+void deformable_forward(const py::array& x, const py::array& affinity, const py::array& offset,
+                        const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
+                        const OptArray& states, int kernel_size, int dilation, int iterations,
+                        const std::string& inject, int num_threads) {
+  if (given(sparse) != given(sparse_weight))
+    throw py::value_error("sparse and sparse_weight must be given together");
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, given(sparse));
+  const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
+  const py::ssize_t kk = kernel_size * kernel_size;
+  sspn::DeformableForward<T> buf;
+  buf.x = checked<T>(x, "x", {B, C, H, W}, false, true);
+  buf.affinity = checked<T>(affinity, "affinity", {B, kk, H, W}, false, true);
+  buf.offset = checked<T>(offset, "offset", {B, 2 * kk, H, W}, false, true);
+  buf.sparse = checked<T>(sparse, "sparse", {B, C, H, W}, false, false);
+  buf.sparse_weight = checked<T>(sparse_weight, "sparse_weight", {B, 1, H, W}, false, false);
+  buf.out = checked<T>(out, "out", {B, C, H, W}, true, true);
+  buf.states = checked<T>(states, "states", {2, iterations, B, C, H, W}, true, false);
+  py::gil_scoped_release release;
+  sspn::deformable_forward<T>(cfg, buf, num_threads);
+}
+
+template <typename T>
+void deformable_backward(const py::array& grad_out, const py::array& x, const py::array& affinity,
+                         const py::array& offset, const OptArray& sparse, const OptArray& sparse_weight,
+                         const py::array& states, const py::array& grad_x, const py::array& grad_affinity,
+                         const py::array& grad_offset, const OptArray& grad_sparse,
+                         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
+                         const std::string& inject, int num_threads) {
+  if (given(sparse) != given(sparse_weight))
+    throw py::value_error("sparse and sparse_weight must be given together");
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, given(sparse));
+  const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
+  const py::ssize_t kk = kernel_size * kernel_size;
+  sspn::DeformableBackward<T> buf;
+  buf.grad_out = checked<T>(grad_out, "grad_out", {B, C, H, W}, false, true);
+  buf.x = checked<T>(x, "x", {B, C, H, W}, false, true);
+  buf.affinity = checked<T>(affinity, "affinity", {B, kk, H, W}, false, true);
+  buf.offset = checked<T>(offset, "offset", {B, 2 * kk, H, W}, false, true);
+  buf.sparse = checked<T>(sparse, "sparse", {B, C, H, W}, false, false);
+  buf.sparse_weight = checked<T>(sparse_weight, "sparse_weight", {B, 1, H, W}, false, false);
+  buf.states = checked<T>(states, "states", {2, iterations, B, C, H, W}, false, true);
+  buf.grad_x = checked<T>(grad_x, "grad_x", {B, C, H, W}, true, true);
+  buf.grad_affinity = checked<T>(grad_affinity, "grad_affinity", {B, kk, H, W}, true, true);
+  buf.grad_offset = checked<T>(grad_offset, "grad_offset", {B, 2 * kk, H, W}, true, true);
+  buf.grad_sparse = checked<T>(grad_sparse, "grad_sparse", {B, C, H, W}, true, cfg.has_sparse);
+  buf.grad_sparse_weight =
+      checked<T>(grad_sparse_weight, "grad_sparse_weight", {B, 1, H, W}, true, cfg.has_sparse);
+  py::gil_scoped_release release;
+  sspn::deformable_backward<T>(cfg, buf, num_threads);
+}
+
 // Dispatches on x's dtype; the per-buffer checks then insist that all buffers match it.
 template <typename F32, typename F64>
 auto by_dtype(const py::array& x, F32 f32, F64 f64) {
@@ -223,6 +295,51 @@ PYBIND11_MODULE(_C, m) {
       py::arg("grad_sparse_weight"), py::arg("kernel_size"), py::arg("dilation"),
       py::arg("iterations"), py::arg("center"), py::arg("padding"), py::arg("inject"),
       py::arg("num_threads"), "Backward of forward(); writes every grad_* buffer.");
+  m.def(
+      "deformable_forward",
+      [](const py::array& x, const py::array& affinity, const py::array& offset, const OptArray& sparse,
+         const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size,
+         int dilation, int iterations, const std::string& inject, int num_threads) {
+        by_dtype(
+            x,
+            [&] {
+              deformable_forward<float>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size,
+                                        dilation, iterations, inject, num_threads);
+            },
+            [&] {
+              deformable_forward<double>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size,
+                                         dilation, iterations, inject, num_threads);
+            });
+      },
+      py::arg("x"), py::arg("affinity"), py::arg("offset"), py::arg("sparse"), py::arg("sparse_weight"),
+      py::arg("out"), py::arg("states"), py::arg("kernel_size"), py::arg("dilation"), py::arg("iterations"),
+      py::arg("inject"), py::arg("num_threads"),
+      "deformable_propagate forward; states (2,iterations,B,C,H,W) or None for the backward.");
+  m.def(
+      "deformable_backward",
+      [](const py::array& grad_out, const py::array& x, const py::array& affinity, const py::array& offset,
+         const OptArray& sparse, const OptArray& sparse_weight, const py::array& states, const py::array& grad_x,
+         const py::array& grad_affinity, const py::array& grad_offset, const OptArray& grad_sparse,
+         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
+         const std::string& inject, int num_threads) {
+        by_dtype(
+            x,
+            [&] {
+              deformable_backward<float>(grad_out, x, affinity, offset, sparse, sparse_weight, states, grad_x,
+                                         grad_affinity, grad_offset, grad_sparse, grad_sparse_weight,
+                                         kernel_size, dilation, iterations, inject, num_threads);
+            },
+            [&] {
+              deformable_backward<double>(grad_out, x, affinity, offset, sparse, sparse_weight, states, grad_x,
+                                          grad_affinity, grad_offset, grad_sparse, grad_sparse_weight,
+                                          kernel_size, dilation, iterations, inject, num_threads);
+            });
+      },
+      py::arg("grad_out"), py::arg("x"), py::arg("affinity"), py::arg("offset"), py::arg("sparse"),
+      py::arg("sparse_weight"), py::arg("states"), py::arg("grad_x"), py::arg("grad_affinity"),
+      py::arg("grad_offset"), py::arg("grad_sparse"), py::arg("grad_sparse_weight"), py::arg("kernel_size"),
+      py::arg("dilation"), py::arg("iterations"), py::arg("inject"), py::arg("num_threads"),
+      "Backward of deformable_forward.");
   m.def("threading_backend", &sspn::threading_backend,
         "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
   m.def(

@@ -1,7 +1,7 @@
-"""``deformable_propagate``: NLSPN-style propagation at learned offsets (issue 4, in progress).
+"""``deformable_propagate``: NLSPN-style propagation at learned offsets.
 
-Only the reference backend implements it so far; the fused CPU and Warp kernels come next, and
-asking for them says so.
+Backends: ``cpu`` (csrc/deformable.cpp) and ``reference``; the Warp kernels are still to come,
+and asking for them says so.
 """
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ from typing import Optional
 
 from torch import Tensor
 
-from . import reference
+from . import cpu_backend, deformable_cpu, reference
 from .backends import BACKENDS
+from .contract import check_deformable_args
 
-IMPLEMENTED = ("reference",)
+IMPLEMENTED = ("cpu", "reference")
 
 
 def deformable_propagate(
@@ -38,7 +39,8 @@ def deformable_propagate(
         kernel_size, dilation, iterations: as dilated_propagate.
         sparse, sparse_weight: (B,C,H,W), (B,1,H,W) or both None; blended "before" each step
             (NLSPN's preserve_input, not after the last) or "after" each step.
-        backend: None or "reference" (the only one so far).
+        backend: None (``cpu`` for CPU tensors when the extension is built, else the
+            reference), "cpu" or "reference".
 
     Returns:
         (B,C,H,W), differentiable in x, affinity, offset, sparse and sparse_weight.
@@ -49,5 +51,13 @@ def deformable_propagate(
         if backend in BACKENDS:
             raise ValueError(f"backend {backend!r} does not implement deformable_propagate yet; use one of {IMPLEMENTED}")
         raise ValueError(f"backend must be one of {tuple(BACKENDS)} or None, got {backend!r}")
-    return reference.deformable_propagate(x, affinity, offset, kernel_size=kernel_size, dilation=dilation,
-                                          iterations=iterations, sparse=sparse, sparse_weight=sparse_weight, inject=inject)
+    check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
+                          sparse=sparse, sparse_weight=sparse_weight, inject=inject)
+    fused_ok = cpu_backend.IMPORT_ERROR is None and x.device.type == "cpu"
+    if backend == "cpu" and not fused_ok:
+        reason = cpu_backend.IMPORT_ERROR or f"it runs on cpu tensors, but the inputs are on {x.device}"
+        raise ValueError(f"backend 'cpu' cannot run: {reason}")
+    options = dict(kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject)
+    if backend == "cpu" or (backend is None and fused_ok):
+        return deformable_cpu.run(x, affinity, offset, sparse, sparse_weight, **options)
+    return reference.deformable_propagate(x, affinity, offset, sparse=sparse, sparse_weight=sparse_weight, **options)

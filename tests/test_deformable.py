@@ -39,18 +39,24 @@ def _inputs(k, B=2, C=1, H=5, W=6, seed=0, scale=1.5):
     return x, aff, off, sparse, sw
 
 
+BACKENDS = ["reference", "cpu"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("k,d,inject", [(3, 1, "before"), (3, 2, "after"), (5, 1, "before")])
-def test_matches_the_per_sample_loop(k, d, inject):
+def test_matches_the_per_sample_loop(backend, k, d, inject):
     x, aff, off, sparse, sw = _inputs(k)
-    got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=2, sparse=sparse, sparse_weight=sw, inject=inject)
+    got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=2, sparse=sparse, sparse_weight=sw,
+                               inject=inject, backend=backend)
     torch.testing.assert_close(got, _loop(x, aff, off, k, d, 2, sparse, sw, inject), rtol=0, atol=1e-12)
 
 
-def test_samples_far_outside_and_exactly_on_the_border_read_zero():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_samples_far_outside_and_exactly_on_the_border_read_zero(backend):
     x, aff, off, _, _ = _inputs(3, B=1, H=4, W=4)
     off = off * 0
     off[:, 0::2] = -1.0 - torch.arange(4, dtype=torch.float64).view(1, 1, 4, 1)  # lands on y = -1 - ... for row 0
-    got = deformable_propagate(x, aff, off, iterations=1)
+    got = deformable_propagate(x, aff, off, iterations=1, backend=backend)
     torch.testing.assert_close(got, _loop(x, aff, off, 3, 1, 1), rtol=0, atol=1e-12)
 
 
@@ -62,20 +68,23 @@ def test_zero_offsets_equal_dilated_propagation_with_given_centre(k):
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
 
 
-def test_gradients_to_x_affinity_and_offset():
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("inject", ["before", "after"])
+def test_gradients_to_x_affinity_and_offset(backend, inject):
     x, aff, off, sparse, sw = _inputs(3, B=1, H=4, W=4, scale=0.3)
     # Keep samples away from integer positions, where bilinear weights are not differentiable.
     off = off + 0.25
     ts = [t.requires_grad_() for t in (x, aff, off, sparse)]
     assert torch.autograd.gradcheck(
-        lambda x_, a_, o_, s_: deformable_propagate(x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw), ts)
+        lambda x_, a_, o_, s_: deformable_propagate(x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw,
+                                                    inject=inject, backend=backend), ts)
 
 
 @pytest.mark.parametrize("kwargs,exc,match", [
     (dict(offset=torch.zeros(1, 17, 4, 4)), ValueError, r"offset has shape \(1, 17, 4, 4\), expected \(1, 18, 4, 4\)"),
     (dict(affinity=torch.zeros(1, 8, 4, 4)), ValueError, r"affinity has shape \(1, 8, 4, 4\), expected \(1, 9, 4, 4\)"),
     (dict(inject="never"), ValueError, r"inject must be one of \('after', 'before'\), got 'never'"),
-    (dict(backend="cpu"), ValueError, r"backend 'cpu' does not implement deformable_propagate yet"),
+    (dict(backend="warp"), ValueError, r"backend 'warp' does not implement deformable_propagate yet"),
     (dict(backend="tpu"), ValueError, r"backend must be one of .* got 'tpu'"),
     (dict(kernel_size=4), ValueError, r"kernel_size must be odd"),
 ])
@@ -85,3 +94,44 @@ def test_bad_input(kwargs, exc, match):
     x, a, o = args.pop("x"), args.pop("affinity"), args.pop("offset")
     with pytest.raises(exc, match=match):
         deformable_propagate(x, a, o, **args)
+
+
+@pytest.mark.parametrize("case", [dict(iterations=0), dict(iterations=1), dict(B=0), dict(H=1, W=1), dict(sparse=False),
+                                  dict(C=3, iterations=3)], ids=str)
+def test_cpu_equals_reference_forward_and_gradients(case):
+    c = dict(case)
+    use_sparse = c.pop("sparse", True)
+    iterations = c.pop("iterations", 2)
+    x, aff, off, sparse, sw = _inputs(3, **{k: v for k, v in c.items()})
+    ts = [t.requires_grad_() for t in (x, aff, off, sparse, sw)]
+    kw = dict(iterations=iterations, sparse=sparse if use_sparse else None, sparse_weight=sw if use_sparse else None)
+    ref = deformable_propagate(x, aff, off, backend="reference", **kw)
+    got = deformable_propagate(x, aff, off, backend="cpu", **kw)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
+    if ref.numel():
+        g = torch.randn_like(ref)
+        for a, b in zip(torch.autograd.grad(got, ts, g, allow_unused=True), torch.autograd.grad(ref, ts, g, allow_unused=True)):
+            if b is None:
+                assert a is None or a.abs().max() == 0
+            else:
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+def test_cpu_backend_is_deterministic_across_thread_counts(threads):
+    x, aff, off, sparse, sw = _inputs(3, B=2, C=2, H=17, W=13)
+    ts = [t.float().requires_grad_() for t in (x, aff, off)]
+    outs = []
+    for n in (1, 2, 3):
+        torch.set_num_threads(n)
+        y = deformable_propagate(*ts, iterations=3, backend="cpu")
+        outs.append([y.detach()] + list(torch.autograd.grad(y.sum(), ts)))
+    for other in outs[1:]:
+        for a, b in zip(outs[0], other):
+            assert torch.equal(a, b)
+
+
+def test_opcheck_cpu_op():
+    x, aff, off, sparse, sw = _inputs(3, B=1, H=5, W=4)
+    for save in (False, True):
+        args = (x.float(), aff.float(), off.float(), sparse.float(), sw.float(), 3, 1, 2, "before", save)
+        torch.library.opcheck(torch.ops.sspn_ops.deformable_propagate_cpu.default, args)

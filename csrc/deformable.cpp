@@ -1,0 +1,334 @@
+#include "deformable.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <memory>
+#include <vector>
+
+#include "parallel_for.h"
+#include "workspace.h"
+
+namespace sspn {
+namespace {
+
+// Source chunks of the backward's scatter: a constant, so the summation order never depends on
+// the thread count.
+constexpr int64_t kChunks = 4;
+
+struct Dims {
+  int64_t B, C, H, W, P, n;
+  int k, kk, d;
+  explicit Dims(const DeformableConfig& c)
+      : B(c.batch), C(c.channels), H(c.height), W(c.width), P(c.height * c.width),
+        n(c.batch * c.channels * c.height * c.width), k(c.kernel_size),
+        kk(c.kernel_size * c.kernel_size), d(c.dilation) {}
+
+};
+
+// The sample positions do not change from step to step (the offsets are fixed), so they are
+// computed once per call: per (pixel, window position) the four corner indices within the
+// plane (-1 outside) and the fractional parts, from which the weights follow.
+template <typename T>
+struct SampleTable {
+  int32_t* idx;  // (B*P*kk, 4)
+  T* frac;       // (B*P*kk, 2): ly, lx
+  std::unique_ptr<Workspace> mem;
+
+  SampleTable(const Dims& D, const T* offset, int num_threads) {
+    const int64_t count = D.B * D.P * D.kk;
+    mem = std::make_unique<Workspace>(count * (4 * sizeof(int32_t) + 2 * sizeof(T)) + 64);
+    frac = static_cast<T*>(mem->data());
+    idx = reinterpret_cast<int32_t*>(frac + 2 * count);
+    parallel_for(D.B * D.H, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t row = begin; row < end; ++row) {
+        const int64_t b = row / D.H, r = row % D.H;
+        for (int64_t col = 0; col < D.W; ++col)
+          for (int pos = 0; pos < D.kk; ++pos) {
+            const int64_t o = (b * 2 * D.kk + 2 * pos) * D.P + r * D.W + col;
+            const T py = static_cast<T>(r + (pos / D.k - D.k / 2) * D.d) + offset[o];
+            const T px = static_cast<T>(col + (pos % D.k - D.k / 2) * D.d) + offset[o + D.P];
+            const T fy = std::floor(py), fx = std::floor(px);
+            const int64_t y0 = static_cast<int64_t>(fy), x0 = static_cast<int64_t>(fx);
+            const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
+            frac[2 * e] = py - fy;
+            frac[2 * e + 1] = px - fx;
+            for (int a = 0; a < 2; ++a)
+              for (int c = 0; c < 2; ++c) {
+                const int64_t yy = y0 + a, xx = x0 + c;
+                idx[4 * e + a * 2 + c] =
+                    (yy >= 0 && yy < D.H && xx >= 0 && xx < D.W) ? static_cast<int32_t>(yy * D.W + xx) : -1;
+              }
+          }
+      }
+    });
+  }
+
+  // Weights of the four corners of sample e (zero where the corner is outside).
+  void weights(int64_t e, T w[4]) const {
+    const T ly = frac[2 * e], lx = frac[2 * e + 1];
+    const int32_t* id = idx + 4 * e;
+    w[0] = id[0] >= 0 ? (T(1) - ly) * (T(1) - lx) : T(0);
+    w[1] = id[1] >= 0 ? (T(1) - ly) * lx : T(0);
+    w[2] = id[2] >= 0 ? ly * (T(1) - lx) : T(0);
+    w[3] = id[3] >= 0 ? ly * lx : T(0);
+  }
+};
+
+template <typename T>
+inline T gather4(const T* plane, const int32_t* id, const T w[4]) {
+  T v = 0;
+  for (int i = 0; i < 4; ++i)
+    if (id[i] >= 0) v += w[i] * plane[id[i]];
+  return v;
+}
+
+// y = step(S): rows [begin, end) of the flattened (B*H) row index.
+template <typename T>
+void step_rows(const Dims& D, const SampleTable<T>& tab, const T* aff, const T* S, T* y, int64_t begin,
+               int64_t end) {
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / D.H, r = row % D.H;
+    for (int64_t col = 0; col < D.W; ++col) {
+      const int64_t pix = r * D.W + col;
+      for (int64_t ch = 0; ch < D.C; ++ch) {
+        const T* plane = S + (b * D.C + ch) * D.P;
+        T acc = 0;
+        for (int pos = 0; pos < D.kk; ++pos) {
+          const int64_t e = (b * D.P + pix) * D.kk + pos;
+          T w[4];
+          tab.weights(e, w);
+          acc += aff[(b * D.kk + pos) * D.P + pix] * gather4(plane, tab.idx + 4 * e, w);
+        }
+        y[(b * D.C + ch) * D.P + pix] = acc;
+      }
+    }
+  }
+}
+
+template <typename T>
+void blend(const Dims& D, const T* v, const T* sparse, const T* sw, T* out, int num_threads) {
+  parallel_for(D.B * D.C, num_threads, [&](int64_t begin, int64_t end) {
+    for (int64_t bc = begin; bc < end; ++bc) {
+      const int64_t b = bc / D.C;
+      for (int64_t p = 0; p < D.P; ++p) {
+        const T w = sw[b * D.P + p];
+        out[bc * D.P + p] = w * sparse[bc * D.P + p] + (T(1) - w) * v[bc * D.P + p];
+      }
+    }
+  });
+}
+
+}  // namespace
+
+std::string validate(const DeformableConfig& cfg) {
+  if (cfg.batch < 0 || cfg.channels < 0 || cfg.height < 0 || cfg.width < 0) return "shape must be non-negative";
+  if (cfg.kernel_size < 1 || cfg.kernel_size % 2 == 0)
+    return "kernel_size must be a positive odd number, got " + std::to_string(cfg.kernel_size);
+  if (cfg.dilation < 1) return "dilation must be >= 1, got " + std::to_string(cfg.dilation);
+  if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
+  return "";
+}
+
+template <typename T>
+void deformable_forward(const DeformableConfig& cfg, const DeformableForward<T>& buf, int num_threads) {
+  const Dims D(cfg);
+  const int T_ = cfg.iterations;
+  if (D.n == 0) return;
+  if (T_ == 0) {
+    std::memcpy(buf.out, buf.x, sizeof(T) * D.n);
+    return;
+  }
+  // Without saved states, S_t and y_t live in scratch; the blended output of an after-blend
+  // step needs its own buffer either way. One plane copy per step keeps the bookkeeping plain.
+  Workspace scratch(sizeof(T) * 3 * D.n);
+  T* bufS = static_cast<T*>(scratch.data());
+  T* bufY = bufS + D.n;
+  T* bufP = bufY + D.n;
+  const bool before = cfg.has_sparse && cfg.inject_before, after = cfg.has_sparse && !cfg.inject_before;
+  const SampleTable<T> tab(D, buf.offset, num_threads);
+  const T* prev = buf.x;  // what step t reads before its own blend: x, or step t-1's output
+  for (int t = 0; t < T_; ++t) {
+    T* S = buf.states ? buf.states + t * D.n : bufS;
+    T* y = buf.states ? buf.states + (T_ + t) * D.n : bufY;
+    if (before) blend(D, prev, buf.sparse, buf.sparse_weight, S, num_threads);
+    else std::memcpy(S, prev, sizeof(T) * D.n);
+    parallel_for(D.B * D.H, num_threads,
+                 [&](int64_t b, int64_t e) { step_rows(D, tab, buf.affinity, S, y, b, e); });
+    if (after) {
+      blend(D, y, buf.sparse, buf.sparse_weight, bufP, num_threads);
+      prev = bufP;
+    } else {
+      prev = y;
+    }
+  }
+  std::memcpy(buf.out, prev, sizeof(T) * D.n);
+}
+
+template <typename T>
+void deformable_backward(const DeformableConfig& cfg, const DeformableBackward<T>& buf, int num_threads) {
+  const Dims D(cfg);
+  const int T_ = cfg.iterations;
+  const int64_t na = D.B * D.kk * D.P, no = 2 * na;
+  std::fill(buf.grad_affinity, buf.grad_affinity + na, T(0));
+  std::fill(buf.grad_offset, buf.grad_offset + no, T(0));
+  if (cfg.has_sparse) {
+    std::fill(buf.grad_sparse, buf.grad_sparse + D.n, T(0));
+    std::fill(buf.grad_sparse_weight, buf.grad_sparse_weight + D.B * D.P, T(0));
+  }
+  if (D.n == 0) return;
+  if (T_ == 0) {
+    std::memcpy(buf.grad_x, buf.grad_out, sizeof(T) * D.n);
+    return;
+  }
+  Workspace scratch(sizeof(T) * (2 + kChunks) * D.n);
+  T* g = static_cast<T*>(scratch.data());  // dL/d(output of step t, blended when inject=after)
+  T* gS = g + D.n;                         // dL/dS_t
+  T* part = gS + D.n;                      // kChunks partial scatters per plane
+  std::memcpy(g, buf.grad_out, sizeof(T) * D.n);
+  const T* sw = buf.sparse_weight;
+  const SampleTable<T> tab(D, buf.offset, num_threads);
+  for (int t = T_ - 1; t >= 0; --t) {
+    const T* S = buf.states + t * D.n;
+    const T* y = buf.states + (T_ + t) * D.n;
+    // h = dL/dy_t: through the after-blend when there is one (its weight gradient first, from
+    // the gradient before the blend).
+    if (cfg.has_sparse && !cfg.inject_before) {
+      parallel_for(D.B, num_threads, [&](int64_t begin, int64_t end) {
+        for (int64_t b = begin; b < end; ++b)
+          for (int64_t p = 0; p < D.P; ++p)
+            for (int64_t ch = 0; ch < D.C; ++ch) {
+              const int64_t i = (b * D.C + ch) * D.P + p;
+              buf.grad_sparse_weight[b * D.P + p] += (buf.sparse[i] - y[i]) * g[i];
+            }
+      });
+      parallel_for(D.B * D.C, num_threads, [&](int64_t begin, int64_t end) {
+        for (int64_t bc = begin; bc < end; ++bc) {
+          const int64_t b = bc / D.C;
+          for (int64_t p = 0; p < D.P; ++p) {
+            const int64_t i = bc * D.P + p;
+            const T w = sw[b * D.P + p];
+            buf.grad_sparse[i] += w * g[i];
+            g[i] = (T(1) - w) * g[i];
+          }
+        }
+      });
+    }
+    const T* h = g;
+    // Own-pixel gradients: affinity and offset.
+    parallel_for(D.B * D.H, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t row = begin; row < end; ++row) {
+        const int64_t b = row / D.H, r = row % D.H;
+        for (int64_t col = 0; col < D.W; ++col) {
+          const int64_t pix = r * D.W + col;
+          for (int pos = 0; pos < D.kk; ++pos) {
+            const int64_t e = (b * D.P + pix) * D.kk + pos;
+            const int32_t* id = tab.idx + 4 * e;
+            const T ly = tab.frac[2 * e], lx = tab.frac[2 * e + 1];
+            T w[4];
+            tab.weights(e, w);
+            // d(weight)/dy and d(weight)/dx of the corners (00, 01, 10, 11), zero outside.
+            const T dwy[4] = {id[0] >= 0 ? lx - T(1) : T(0), id[1] >= 0 ? -lx : T(0),
+                              id[2] >= 0 ? T(1) - lx : T(0), id[3] >= 0 ? lx : T(0)};
+            const T dwx[4] = {id[0] >= 0 ? ly - T(1) : T(0), id[1] >= 0 ? T(1) - ly : T(0),
+                              id[2] >= 0 ? -ly : T(0), id[3] >= 0 ? ly : T(0)};
+            const T a = buf.affinity[(b * D.kk + pos) * D.P + pix];
+            T ga = 0, gy = 0, gx = 0;
+            for (int64_t ch = 0; ch < D.C; ++ch) {
+              const T* plane = S + (b * D.C + ch) * D.P;
+              const T hv = h[(b * D.C + ch) * D.P + pix];
+              T v = 0, vy = 0, vx = 0;
+              for (int i = 0; i < 4; ++i)
+                if (id[i] >= 0) {
+                  const T c = plane[id[i]];
+                  v += w[i] * c;
+                  vy += dwy[i] * c;
+                  vx += dwx[i] * c;
+                }
+              ga += hv * v;
+              gy += hv * a * vy;
+              gx += hv * a * vx;
+            }
+            buf.grad_affinity[(b * D.kk + pos) * D.P + pix] += ga;
+            buf.grad_offset[(b * 2 * D.kk + 2 * pos) * D.P + pix] += gy;
+            buf.grad_offset[(b * 2 * D.kk + 2 * pos + 1) * D.P + pix] += gx;
+          }
+        }
+      }
+    });
+    // dL/dS_t: scatter to the bilinear corners. Sources are split into a fixed number of row
+    // chunks per plane, each scattering into a private buffer, and the buffers are summed in
+    // chunk order: parallel, and independent of the thread count.
+    parallel_for(D.B * D.C * kChunks, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t bc = item / kChunks, chunk = item % kChunks;
+        const int64_t b = bc / D.C;
+        T* dst = part + item * D.P;
+        std::fill(dst, dst + D.P, T(0));
+        const int64_t rows = (D.H + kChunks - 1) / kChunks;
+        const int64_t r0 = chunk * rows, r1 = std::min<int64_t>(D.H, r0 + rows);
+        for (int64_t r = r0; r < r1; ++r)
+          for (int64_t col = 0; col < D.W; ++col) {
+            const T hv = h[bc * D.P + r * D.W + col];
+            if (hv == T(0)) continue;
+            for (int pos = 0; pos < D.kk; ++pos) {
+              const int64_t e = (b * D.P + r * D.W + col) * D.kk + pos;
+              T w[4];
+              tab.weights(e, w);
+              const T a = buf.affinity[(b * D.kk + pos) * D.P + r * D.W + col] * hv;
+              const int32_t* id = tab.idx + 4 * e;
+              for (int i = 0; i < 4; ++i)
+                if (id[i] >= 0) dst[id[i]] += a * w[i];
+            }
+          }
+      }
+    });
+    parallel_for(D.B * D.C, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t bc = begin; bc < end; ++bc) {
+        T* out = gS + bc * D.P;
+        const T* src = part + bc * kChunks * D.P;
+        for (int64_t p = 0; p < D.P; ++p) {
+          T v = src[p];
+          for (int c = 1; c < kChunks; ++c) v += src[c * D.P + p];
+          out[p] = v;
+        }
+      }
+    });
+    // Through S_t = blend(x_t) (inject=before) or S_t = x_t; x_t is y_{t-1} (blended after, if
+    // inject=after) or x for t = 0.
+    const T* xt = t == 0 ? buf.x : buf.states + (T_ + t - 1) * D.n;  // y_{t-1}, unblended
+    T* next = t == 0 ? buf.grad_x : g;
+    parallel_for(D.B * D.C, num_threads, [&](int64_t begin, int64_t end) {
+      for (int64_t bc = begin; bc < end; ++bc) {
+        const int64_t b = bc / D.C;
+        for (int64_t p = 0; p < D.P; ++p) {
+          const int64_t i = bc * D.P + p;
+          if (cfg.has_sparse && cfg.inject_before) {
+            const T w = sw[b * D.P + p];
+            buf.grad_sparse[i] += w * gS[i];
+            next[i] = (T(1) - w) * gS[i];
+          } else {
+            next[i] = gS[i];
+          }
+        }
+      }
+    });
+    if (cfg.has_sparse && cfg.inject_before) {
+      parallel_for(D.B, num_threads, [&](int64_t begin, int64_t end) {
+        for (int64_t b = begin; b < end; ++b)
+          for (int64_t p = 0; p < D.P; ++p)
+            for (int64_t ch = 0; ch < D.C; ++ch) {
+              const int64_t i = (b * D.C + ch) * D.P + p;
+              buf.grad_sparse_weight[b * D.P + p] += (buf.sparse[i] - xt[i]) * gS[i];
+            }
+      });
+    }
+  }
+}
+
+template void deformable_forward<float>(const DeformableConfig&, const DeformableForward<float>&, int);
+template void deformable_forward<double>(const DeformableConfig&, const DeformableForward<double>&, int);
+template void deformable_backward<float>(const DeformableConfig&, const DeformableBackward<float>&, int);
+template void deformable_backward<double>(const DeformableConfig&, const DeformableBackward<double>&, int);
+
+}  // namespace sspn
