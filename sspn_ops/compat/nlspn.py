@@ -15,8 +15,8 @@ loads with ``strict=True``. Upstream behaviour, quirks included:
 
 ``conf_mode="corrected"`` samples the confidence at p + p_n + Δp_n and leaves the offsets
 alone. ``completionformer()`` gives CompletionFormer's flavour: ``tanh(a / 100)``, 6 steps, no
-preserve_input. Propagation runs through :func:`sspn_ops.deformable_propagate` (reference
-backend so far).
+preserve_input. Propagation runs through :func:`sspn_ops.deformable_propagate` (fused on the
+CPU, the reference elsewhere for now).
 """
 from __future__ import annotations
 
