@@ -39,16 +39,10 @@ class BackendStatus:
         return f"{self.name:<10} {self.devices:<28} {state}"
 
 
-def _reference_run(x, affinity, confidence, sparse, sparse_weight, **options):
-    return reference.dilated_propagate(
-        x, affinity, confidence=confidence, sparse=sparse, sparse_weight=sparse_weight, **options
-    )
-
-
 # Filled once at import, so that choosing a backend under torch.compile is plain dictionary
 # reads that dynamo traces without a graph break.
 BACKENDS: dict[str, Backend] = {
-    "reference": Backend("reference", (), _reference_run, None),
+    "reference": Backend("reference", (), reference.propagate_unchecked, None),
     "cpu": Backend("cpu", ("cpu",), cpu_backend.run, cpu_backend.IMPORT_ERROR),
     # Warp's CPU device is serial: it runs there for tests, but is never chosen for CPU tensors.
     "warp": Backend("warp", ("cuda", "cpu"), warp_backend.run, warp_backend.IMPORT_ERROR),

@@ -21,6 +21,16 @@ from torch import Tensor
 NATIVE_DTYPES = (torch.float32, torch.float64)
 
 
+def prepare_inputs(*tensors: Optional[Tensor]) -> tuple[list, bool]:
+    """The inputs in the dtype the kernels compute in (float16/bfloat16 -> float32), and whether
+    a gradient will be asked for (then the forward saves its states)."""
+    dtype = tensors[0].dtype
+    work = dtype if dtype in NATIVE_DTYPES else torch.float32
+    cast = [t if t is None else t.to(work) for t in tensors]
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in cast)
+    return cast, needs_grad
+
+
 @dataclass(frozen=True)
 class PropagateOps:
     forward: object  # the registered custom ops
@@ -31,12 +41,9 @@ class PropagateOps:
             padding: str, inject: str) -> Tensor:
         """Backend entry point: half precision is computed in float32 and cast back; states are
         saved only when a gradient will be asked for."""
-        dtype = x.dtype
-        work = dtype if dtype in NATIVE_DTYPES else torch.float32
-        tensors = [t if t is None else t.to(work) for t in (x, affinity, confidence, sparse, sparse_weight)]
-        needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+        tensors, needs_grad = prepare_inputs(x, affinity, confidence, sparse, sparse_weight)
         out, _ = self.forward(*tensors, kernel_size, dilation, iterations, center, padding, inject, needs_grad)
-        return out if work == dtype else out.to(dtype)
+        return out.to(x.dtype)
 
 
 def register_propagate_ops(name: str, forward_impl: Callable, backward_impl: Callable, device_types=None) -> PropagateOps:

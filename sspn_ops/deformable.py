@@ -60,4 +60,4 @@ def deformable_propagate(
     options = dict(kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject)
     if backend == "cpu" or (backend is None and fused_ok):
         return deformable_cpu.run(x, affinity, offset, sparse, sparse_weight, **options)
-    return reference.deformable_propagate(x, affinity, offset, sparse=sparse, sparse_weight=sparse_weight, **options)
+    return reference.deformable_unchecked(x, affinity, offset, sparse, sparse_weight, **options)

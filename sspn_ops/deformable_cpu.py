@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from .cpu_backend import _C, IMPORT_ERROR
-from .custom_op import NATIVE_DTYPES, empty_like_or_none, or_empty
+from .custom_op import empty_like_or_none, or_empty, prepare_inputs
 
 
 def _np(t: Optional[Tensor]):
@@ -83,9 +83,6 @@ torch.library.register_autograd("sspn_ops::deformable_propagate_cpu", _backward,
 def run(x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor], sparse_weight: Optional[Tensor], *,
         kernel_size: int, dilation: int, iterations: int, inject: str) -> Tensor:
     """Half precision computed in float32; states saved only when a gradient will be asked for."""
-    dtype = x.dtype
-    work = dtype if dtype in NATIVE_DTYPES else torch.float32
-    ts = [t if t is None else t.to(work) for t in (x, affinity, offset, sparse, sparse_weight)]
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in ts)
+    ts, needs_grad = prepare_inputs(x, affinity, offset, sparse, sparse_weight)
     out, _ = forward(*ts, kernel_size, dilation, iterations, inject, needs_grad)
-    return out if work == dtype else out.to(dtype)
+    return out.to(x.dtype)

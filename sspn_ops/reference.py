@@ -58,6 +58,14 @@ def dilated_propagate(
         confidence=confidence, sparse=sparse, sparse_weight=sparse_weight,
         center=center, padding=padding, inject=inject,
     )
+    return propagate_unchecked(x, affinity, confidence, sparse, sparse_weight, kernel_size=kernel_size,
+                               dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
+
+
+def propagate_unchecked(x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
+                        sparse_weight: Optional[Tensor], *, kernel_size: int, dilation: int, iterations: int,
+                        center: str, padding: str, inject: str) -> Tensor:
+    """dilated_propagate on arguments already checked (the backend entry: the public op checks once)."""
     kk = kernel_size * kernel_size
     c = kk // 2
     derived = affinity.shape[1] == kk - 1
@@ -119,6 +127,14 @@ def deformable_propagate(
     """
     check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
                           sparse=sparse, sparse_weight=sparse_weight, inject=inject)
+    return deformable_unchecked(x, affinity, offset, sparse, sparse_weight, kernel_size=kernel_size, dilation=dilation,
+                                iterations=iterations, inject=inject)
+
+
+def deformable_unchecked(x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor],
+                         sparse_weight: Optional[Tensor], *, kernel_size: int, dilation: int, iterations: int,
+                         inject: str) -> Tensor:
+    """deformable_propagate on arguments already checked."""
     B, C, H, W = x.shape
     k, kk = kernel_size, kernel_size * kernel_size
     rows = torch.arange(H, device=x.device, dtype=x.dtype).view(1, H, 1).expand(B, H, W)
