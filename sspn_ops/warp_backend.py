@@ -12,6 +12,7 @@ kernel configuration) took, kernel build or cache load included.
 from __future__ import annotations
 
 import importlib.util
+import os
 import threading
 import time
 from typing import Optional
@@ -54,8 +55,9 @@ class _Launcher:
         self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
         key = (str(like.dtype), str(like.device), config)
         t0 = time.perf_counter()
-        from .warp_kernels import kernels
+        from .warp_kernels import BLOCK, kernels
 
+        self.block = BLOCK
         self.k = kernels(self.dtype, *config)
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
@@ -65,6 +67,9 @@ class _Launcher:
         """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets)."""
         flat = (self.dummy if t is None else t).view(-1)
         return self.wp.from_torch(flat, dtype=self.dtype, requires_grad=False, return_ctype=True)
+
+    def int_arr(self, t: Tensor):
+        return self.wp.from_torch(t, dtype=self.wp.int32, requires_grad=False, return_ctype=True)
 
     def launch(self, name: str, dims, *args) -> None:
         self.recorded(name, dims, args).launch(self.stream)
@@ -77,7 +82,7 @@ class _Launcher:
         key = (self.k[name], self.device.alias, dims)
         rec = cache.get(key)
         if rec is None:
-            rec = cache[key] = self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device,
+            rec = cache[key] = self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device, block_dim=self.block,
                                               record_cmd=True)
         else:
             for i, v in enumerate(args):
@@ -124,6 +129,52 @@ def _check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
                          f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch")
 
 
+# Blocks per multiprocessor of a fused launch: the kernels' launch bounds (warp_kernels.KERNEL)
+# guarantee that this many fit on every multiprocessor, so the whole grid is resident at once,
+# which the grid barrier between steps needs.
+_FUSED_BLOCKS_PER_SM = 4
+_BARRIERS: dict = {}
+
+
+def fused_enabled(device: torch.device, iterations: int) -> bool:
+    """Whether a call runs all its steps in one launch (CUDA only; Warp's CPU device runs a
+    launch's threads one after another, where a grid barrier cannot work; SSPN_OPS_WARP_FUSED=serial
+    runs them there in one thread, for tests). Off with SSPN_OPS_WARP_FUSED=0, and under an MPS
+    thread limit, where the grid might not be resident."""
+    mode = os.environ.get("SSPN_OPS_WARP_FUSED", "1")
+    if iterations < 2:
+        return False
+    if device.type != "cuda":
+        # Tests only: one thread does every pixel of a step, so the barrier is trivially met
+        # and the fused kernels' logic is checked on Warp's CPU device.
+        return mode == "serial"
+    return mode != "0" and not os.environ.get("CUDA_MPS_ACTIVE_THREAD_PERCENTAGE")
+
+
+def _fused_threads(device: torch.device, pixels: int, block: int) -> int:
+    if device.type != "cuda":
+        return 1
+    sms = torch.cuda.get_device_properties(device).multi_processor_count
+    blocks = min(_FUSED_BLOCKS_PER_SM * sms, -(-pixels // block))
+    return blocks * block
+
+
+def _barrier(device: torch.device) -> Tensor:
+    """The grid barrier's counters for torch's current stream (one per stream, so that fused
+    launches on two streams never share one); made once, reused by every launch."""
+    key = (device.index, torch.cuda.current_stream(device).cuda_stream) if device.type == "cuda" else ("cpu",)
+    bar = _BARRIERS.get(key)
+    if bar is None:
+        bar = _BARRIERS[key] = torch.zeros(4, dtype=torch.int32, device=device)
+    return bar
+
+
+def barrier_failures() -> int:
+    """How many streams' fused launches hit the barrier timeout (a grid that was not resident at
+    once; their results are wrong). Synchronises; for tests and diagnostics."""
+    return sum(int(bar[2].item() != 0) for bar in _BARRIERS.values())
+
+
 def _contiguous(*ts):
     return [None if t is None else t.contiguous() for t in ts]
 
@@ -149,8 +200,12 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     # Buffers as (array, slot): the saved states are one (T*B,C,H,W) array indexed by step.
     a_out = L.arr(out)
     states4 = L.arr(states) if save_states else None
+    fused = fused_enabled(x.device, T)
     if save_states:
         S = (states4, 0)
+    elif fused:  # the fused kernel ping-pongs between the two slots of one buffer
+        work = x.new_empty((2, *x.shape))
+        S = (L.arr(work), 0)
     elif has_sparse and inject == "before":
         S = (L.arr(torch.empty_like(x)), 0)
     else:
@@ -159,6 +214,14 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
         L.launch("blend", dims, a_x, a_s, a_sw, S[0], C, H, W)  # into slot 0 of S
     elif save_states:
         states[0].copy_(x)
+    elif fused:
+        work[0].copy_(x)
+    if fused:
+        NT = _fused_threads(x.device, dims, L.block)
+        L.launch("forward_fused", NT, S[0], a_x, a_aff, a_q, a_s, a_sw, a_out, L.int_arr(_barrier(x.device)), B, C, H,
+                 W, K, dilation, T, int(save_states), int(has_sparse), int(inject == "after"), *flags, NT)
+        L.done()
+        return out, states
     spare = (L.arr(torch.empty_like(x)), 0) if not save_states and T > 1 else None
     step = None
     for t in range(T):
@@ -210,17 +273,22 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
     L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), H, W, K, dilation, derived, has_conf)
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
-    step = None
-    for t in range(T - 1, -1, -1):
-        do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
-        gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
-        if step is None:
-            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W, K,
-                                                      dilation, do_blend, *flags))
-        else:
-            for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
-                step.set_param_at_index_from_ctype(i, v)
-        step.launch(L.stream)
+    if fused_enabled(x.device, T):
+        NT = _fused_threads(x.device, dims, L.block)
+        L.launch("backward_fused", NT, hist4, a_wcp, a_aff, a_q, a_sw, a_gx, L.int_arr(_barrier(x.device)), B, C, H, W, K,
+                 dilation, T, has_sparse, int(inject == "after"), *flags, NT)
+    else:
+        step = None
+        for t in range(T - 1, -1, -1):
+            do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
+            gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
+            if step is None:
+                step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W,
+                                                          K, dilation, do_blend, *flags))
+            else:
+                for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
+                    step.set_param_at_index_from_ctype(i, v)
+            step.launch(L.stream)
     E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
     states4 = L.arr(states.contiguous())
     L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),

@@ -12,11 +12,54 @@ Flags are ints (0/1): Warp kernels take no Python bools. Absent optional inputs 
 1-element dummies with their flag 0. States and gradients of several steps live in one flat
 buffer of batch-major slots: slot s of batch b starts at ((s*B + b)*C)*H*W.
 """
-from __future__ import annotations
+# No "from __future__ import annotations": Warp reads the kernel and function annotations as
+# objects, and those of functions defined in kernels() refer to its local dtype.
 
 import functools
 
 import warp as wp
+
+BLOCK = 256  # threads per block of every launch (the launch bounds below assume it)
+
+
+# A grid-wide barrier for kernels whose blocks are all resident at once (the fused kernels;
+# warp_backend.py sizes their grid from the multiprocessor count and the launch bounds). The
+# arrival counter (bar[0]) is back at 0 after every barrier and bar[1] counts generations, so
+# the buffer is reused across launches without a reset. A barrier that waits more than ~10 s
+# (a grid that was not co-resident, e.g. under an MPS limit) sets bar[2] and stops waiting
+# instead of hanging the GPU: the result is then wrong, and warp_backend reports it.
+_GRID_SYNC = r"""
+#if defined(__CUDA_ARCH__)
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        unsigned int* count = reinterpret_cast<unsigned int*>(bar.data);
+        volatile unsigned int* gen = count + 1;
+        volatile unsigned int* failed = count + 2;
+        if (*failed == 0u) {
+            const unsigned int g = *gen;
+            __threadfence();
+            if (atomicAdd(count, 1u) == gridDim.x - 1) {
+                atomicExch(count, 0u);
+                __threadfence();
+                atomicAdd(count + 1, 1u);
+            } else {
+                const long long start = clock64();
+                while (*gen == g) {
+                    __nanosleep(20);
+                    if (clock64() - start > 20000000000LL) { *failed = 1u; break; }
+                }
+            }
+            __threadfence();
+        }
+    }
+    __syncthreads();
+#endif
+"""
+
+
+@wp.func_native(_GRID_SYNC)
+def grid_sync(bar: wp.array(dtype=wp.int32)):
+    ...
 
 
 @wp.func
@@ -50,6 +93,15 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
     return wp.min(hi, n - 1)
 
 
+# Launch bounds cap the registers so that enough warps are resident to hide the latency of
+# the gathers: Warp's default (no bound) let nvcc take 126 registers for the forward step, 25%
+# occupancy, and the step ran at 15% of the memory bandwidth (Nsight Compute, H100). The
+# grid-stride loop is dropped (one pixel per thread) and neighbour loops up to k=7 unrolled.
+_OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
+KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **_OPTIONS)  # <= 64 registers
+HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **_OPTIONS)  # <= 128: per-pixel accumulators
+
+
 @functools.lru_cache(maxsize=None)
 def kernels(dtype, k: int, zeros: int) -> dict:
     """The kernels for one float type, kernel size and padding, built once.
@@ -64,8 +116,10 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     NB = kk - 1
     half = k // 2
     centre = kk // 2
+    vecN = wp.types.vector(length=NB, dtype=dtype)
+    ivecN = wp.types.vector(length=NB, dtype=wp.int32)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @KERNEL
     def blend(x: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
               out: wp.array(dtype=dtype), C: int, H: int, W: int):
         tid = wp.tid()
@@ -77,12 +131,13 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             i = (b * C + ch) * P + rem
             out[i] = w * sparse[i] + (dtype(1.0) - w) * x[i]
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def forward_step(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                     conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                     out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                     do_blend: int, derived: int, current: int, has_conf: int):
-        tid = wp.tid()
+    @wp.func
+    def forward_pixel(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                      conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                      out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                      do_blend: int, derived: int, current: int, has_conf: int, tid: int):
+        # Branch-free: every load uses an in-image (clamped) index and is issued whatever the
+        # flags, so that the two dozen loads of a pixel are in flight together; masks select.
         P = H * W
         b = tid // P
         rem = tid - b * P
@@ -91,42 +146,82 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         s_base = (s_slot * B + b) * C * P
         o_base = (o_slot * B + b) * C * P
         a_base = b * K * P + rem
-        q_base = b * P
+        q_base = b * P * has_conf  # absent confidence: a 1-element dummy, always index 0
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        wsw = zero
+        if do_blend != 0:
+            wsw = sw[b * P + rem]
         for ch in range(C):
-            wsum = dtype(0.0)
-            acc = dtype(0.0)
+            wsum = zero
+            acc = zero
             sc = s_base + ch * P
             for n in range(NB):
                 p = window_pos(n, kk)
                 rr = r + (p // k - half) * d
                 cc = col + (p % k - half) * d
-                a_ch = n
-                if derived == 0:
-                    a_ch = p
-                a = aff[a_base + a_ch * P]
                 inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-                if inside or zeros == 0:
-                    nb = clampi(rr, H) * W + clampi(cc, W)
-                    w = a
-                    if has_conf != 0:
-                        w = a * conf[q_base + nb]
-                    wsum += w
-                    acc += w * S[sc + nb]
-                elif has_conf == 0:
-                    wsum += a  # outside with zero padding: no value, the weight stays
-            wc = dtype(1.0) - wsum
-            if derived == 0:
-                wc = aff[a_base + centre * P]
-            y = x0[(b * C + ch) * P + rem]
-            if current != 0:
-                y = S[sc + rem]
+                nb = clampi(rr, H) * W + clampi(cc, W)
+                a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
+                q = conf[(q_base + nb) * has_conf]
+                v = S[sc + nb]
+                if wp.static(zeros != 0):
+                    v = wp.where(inside, v, zero)
+                    # Outside with zero padding: no value; the weight stays unless the
+                    # confidence (zero there) removes it.
+                    q = wp.where(inside, q, zero)
+                w = wp.where(has_conf != 0, a * q, a)
+                wsum += w
+                acc += w * v
+            wc = wp.where(derived != 0, one - wsum, aff[a_base + centre * P])
+            y = wp.where(current != 0, S[sc + rem], x0[(b * C + ch) * P + rem])
             v = wc * y + acc
             if do_blend != 0:
-                w = sw[b * P + rem]
-                v = w * sparse[(b * C + ch) * P + rem] + (dtype(1.0) - w) * v
+                v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @KERNEL
+    def forward_step(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                     conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                     out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                     do_blend: int, derived: int, current: int, has_conf: int):
+        forward_pixel(S, s_slot, x0, aff, conf, sparse, sw, out, o_slot, B, C, H, W, K, d, do_blend, derived,
+                      current, has_conf, wp.tid())
+
+    @KERNEL
+    def forward_fused(work: wp.array(dtype=dtype), x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                      conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                      out: wp.array(dtype=dtype), bar: wp.array(dtype=wp.int32), B: int, C: int, H: int, W: int,
+                      K: int, d: int, T: int, save: int, has_sparse: int, inject_after: int, derived: int,
+                      current: int, has_conf: int, NT: int):
+        # All T steps in one launch of co-resident blocks, a grid barrier between steps; each
+        # thread takes pixels tid, tid + NT, ... Step t reads work slot t (save: the states the
+        # backward needs) or t % 2 (ping-pong) and writes the next slot, the last step `out`.
+        # The affinity, confidence and sparse planes stay in L2 from one step to the next.
+        tid = wp.tid()
+        total = B * H * W
+        for t in range(T):
+            if t > 0:
+                grid_sync(bar)
+            ss = t % 2
+            ds = (t + 1) % 2
+            if save != 0:
+                ss = t
+                ds = t + 1
+            do_blend = 0
+            if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
+                do_blend = 1
+            i = tid
+            while i < total:
+                if t + 1 == T:
+                    forward_pixel(work, ss, x0, aff, conf, sparse, sw, out, 0, B, C, H, W, K, d, do_blend,
+                                  derived, current, has_conf, i)
+                else:
+                    forward_pixel(work, ss, x0, aff, conf, sparse, sw, work, ds, B, C, H, W, K, d, do_blend,
+                                  derived, current, has_conf, i)
+                i += NT
+
+    @KERNEL
     def centre_weight(aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), wc_out: wp.array(dtype=dtype),
                       H: int, W: int, K: int, d: int, derived: int, has_conf: int):
         tid = wp.tid()
@@ -144,22 +239,21 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             p = window_pos(n, kk)
             rr = r + (p // k - half) * d
             cc = col + (p % k - half) * d
-            a = aff[a_base + n * P]
             inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-            if has_conf == 0:
-                wsum += a
-            elif inside or zeros == 0:
-                wsum += a * conf[b * P + clampi(rr, H) * W + clampi(cc, W)]
+            a = aff[a_base + n * P]
+            q = conf[(b * P + clampi(rr, H) * W + clampi(cc, W)) * has_conf]
+            if wp.static(zeros != 0):
+                q = wp.where(inside, q, dtype(0.0))
+            wsum += wp.where(has_conf != 0, a * q, a)
         wc_out[tid] = dtype(1.0) - wsum
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def backward_step(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
-                      aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                      gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                      do_blend: int, derived: int, current: int, has_conf: int):
+    @wp.func
+    def backward_pixel(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
+                       aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                       gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                       do_blend: int, derived: int, current: int, has_conf: int, tid: int):
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends.
-        tid = wp.tid()
         P = H * W
         b = tid // P
         rem = tid - b * P
@@ -167,160 +261,177 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         col = rem - r * W
         g_base = (gin_slot * B + b) * C * P
         a_base = b * K * P
+        sw_base = b * P * do_blend  # no blend: sparse_weight may be a dummy
+        zero = dtype(0.0)
+        one = dtype(1.0)
         for ch in range(C):
             gc = g_base + ch * P
-            total = dtype(0.0)
+            total = zero
             for n in range(NB):
                 p = window_pos(n, kk)
                 dy = (p // k - half) * d
                 dx = (p % k - half) * d
-                a_ch = n
-                if derived == 0:
-                    a_ch = p
-                if zeros != 0:
+                a_ch = n + (1 - derived) * (p - n)
+                if wp.static(zeros != 0):
                     # One source pixel per neighbour with zero padding.
                     ri = r - dy
                     ci = col - dx
-                    if ri >= 0 and ri < H and ci >= 0 and ci < W:
-                        src = ri * W + ci
-                        h = gin[gc + src]
-                        if do_blend != 0:
-                            h = (dtype(1.0) - sw[b * P + src]) * h
-                        total += aff[a_base + a_ch * P + src] * h
+                    inside = ri >= 0 and ri < H and ci >= 0 and ci < W
+                    src = clampi(ri, H) * W + clampi(ci, W)
+                    h = gin[gc + src]
+                    s = sw[(sw_base + src) * do_blend]
+                    h = wp.where(do_blend != 0, (one - s) * h, h)
+                    total += wp.where(inside, aff[a_base + a_ch * P + src] * h, zero)
                 else:
                     for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
                         for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
                             src = ri * W + ci
                             h = gin[gc + src]
                             if do_blend != 0:
-                                h = (dtype(1.0) - sw[b * P + src]) * h
+                                h = (one - sw[b * P + src]) * h
                             total += aff[a_base + a_ch * P + src] * h
-            v = total
-            if has_conf != 0:
-                v = conf[b * P + rem] * total
-            if current != 0:
-                h = gin[gc + rem]
-                if do_blend != 0:
-                    h = (dtype(1.0) - sw[b * P + rem]) * h
-                v += wcp[b * P + rem] * h
+            q = conf[(b * P + rem) * has_conf]
+            v = wp.where(has_conf != 0, q * total, total)
+            h = gin[gc + rem]
+            s = sw[(sw_base + rem) * do_blend]
+            h = wp.where(do_blend != 0, (one - s) * h, h)
+            v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
             gout[(gout_slot * B + b) * C * P + ch * P + rem] = v
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @KERNEL
+    def backward_step(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
+                      aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                      gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
+                      do_blend: int, derived: int, current: int, has_conf: int):
+        backward_pixel(gin, gin_slot, wcp, aff, conf, sw, gout, gout_slot, B, C, H, W, K, d, do_blend, derived,
+                       current, has_conf, wp.tid())
+
+    @KERNEL
+    def backward_fused(hist: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                       conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
+                       bar: wp.array(dtype=wp.int32), B: int, C: int, H: int, W: int, K: int, d: int, T: int,
+                       has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int, NT: int):
+        # The backward sweep in one launch (see forward_fused): hist slot t holds dL/dS_{t+1};
+        # step t writes slot t-1, step 0 grad_x.
+        tid = wp.tid()
+        total = B * H * W
+        for u in range(T):
+            t = T - 1 - u
+            if u > 0:
+                grid_sync(bar)
+            do_blend = 0
+            if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
+                do_blend = 1
+            i = tid
+            while i < total:
+                if t == 0:
+                    backward_pixel(hist, t, wcp, aff, conf, sw, grad_x, 0, B, C, H, W, K, d, do_blend, derived,
+                                   current, has_conf, i)
+                else:
+                    backward_pixel(hist, t, wcp, aff, conf, sw, hist, t - 1, B, C, H, W, K, d, do_blend, derived,
+                                   current, has_conf, i)
+                i += NT
+
+    @HEAVY_KERNEL
     def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), x: wp.array(dtype=dtype),
                    aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
                    sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
                    grad_aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
                    grad_sw: wp.array(dtype=dtype), T: int, B: int, C: int, H: int, W: int, K: int, d: int,
                    has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int):
-        # Per pixel i, over all steps: G_n = sum_t sum_ch h_t S_t(nb_n), G_c = sum_t sum_ch h_t Y_t;
-        # grad_sparse, grad_sparse_weight (x'_t recomputed), the initial-centre and pre-blend
-        # terms of grad_x; grad_affinity = E_n q_n with E_n = G_n - G_c (derived centre).
-        # hist slot t holds dL/dS_{t+1}; states slot t holds S_t.
+        # Per pixel i, over all steps and channels, in one sweep (steps outer, neighbours
+        # unrolled inside, so that a step's loads are independent and in flight together):
+        # G_n = sum h_t S_t(nb_n), G_c = sum h_t Y_t, with h_t = (1-sw) dL/dS_{t+1} on blending
+        # steps; grad_sparse, grad_sparse_weight (x'_t recomputed from the same loads), the
+        # initial-centre and pre-blend terms of grad_x; grad_affinity = E_n q_n with
+        # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1}; states slot t S_t.
         tid = wp.tid()
         P = H * W
         b = tid // P
         rem = tid - b * P
         r = rem // W
         col = rem - r * W
+        zero = dtype(0.0)
         one = dtype(1.0)
         a_base = b * K * P + rem
-        w_s = dtype(0.0)
+        w_s = zero
         if has_sparse != 0:
             w_s = sw[b * P + rem]
         wc = wcp[b * P + rem]
-        gc = dtype(0.0)
-        for t in range(T):
-            blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
-            for ch in range(C):
-                o = ((t * B + b) * C + ch) * P + rem
-                h = hist[o]
-                if blend_t:
-                    h = (one - w_s) * h
-                y = x[(b * C + ch) * P + rem]
-                if current != 0:
-                    y = states[o]
-                gc += h * y
-        if derived == 0:
-            grad_aff[a_base + centre * P] = gc
+        # The weights and neighbour indices of this pixel, the same at every step.
+        # nbs[n] is the (clamped) neighbour index, made negative (-1 - index) where zero
+        # padding puts the neighbour outside the image: its value is then 0.
+        wn = vecN()
+        nbs = ivecN()
         for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - half) * d
             cc = col + (p % k - half) * d
             inside = rr >= 0 and rr < H and cc >= 0 and cc < W
             nb = clampi(rr, H) * W + clampi(cc, W)
-            g = dtype(0.0)
-            if inside or zeros == 0:
-                for t in range(T):
-                    blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
-                    for ch in range(C):
-                        base = ((t * B + b) * C + ch) * P
-                        h = hist[base + rem]
-                        if blend_t:
-                            h = (one - w_s) * h
-                        g += h * states[base + nb]
-            e = g
-            if derived != 0:
-                e = g - gc
-            qn = one
-            if has_conf != 0:
-                qn = dtype(0.0)
-                if inside or zeros == 0:
-                    qn = conf[b * P + nb]
-                E[(b * NB + n) * P + rem] = e
-            a_ch = n
-            if derived == 0:
-                a_ch = p
-            grad_aff[a_base + a_ch * P] = e * qn
-        # Sparse input, the initial centre and the pre-blend, per channel.
+            a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
+            q = conf[(b * P + nb) * has_conf]
+            if wp.static(zeros != 0):
+                q = wp.where(inside, q, zero)
+                nb = wp.where(inside, nb, -1 - nb)
+            nbs[n] = nb
+            wn[n] = wp.where(has_conf != 0, a * q, a)
+        G = vecN()
+        gc = zero
         pre_blend = has_sparse != 0 and inject_after == 0
-        gw = dtype(0.0)
+        gw = zero
         for ch in range(C):
-            gs = dtype(0.0)
-            g0 = dtype(0.0)
+            gs = zero
+            g0 = zero
             xi = (b * C + ch) * P + rem
+            xv = x[xi]
+            sp = sparse[xi * has_sparse]
             for t in range(T):
                 blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 base = ((t * B + b) * C + ch) * P
                 g = hist[base + rem]
-                h = g
+                h = wp.where(blend_t, (one - w_s) * g, g)
+                y = wp.where(current != 0, states[base + rem], xv)
+                gc += h * y
+                xp = wc * y
+                for n in range(NB):
+                    nb = nbs[n]
+                    s = states[base + wp.max(nb, -1 - nb)]
+                    if wp.static(zeros != 0):
+                        s = wp.where(nb >= 0, s, zero)
+                    G[n] = G[n] + h * s
+                    xp += wn[n] * s
+                g0 += wc * h
                 if blend_t:
-                    h = (one - w_s) * g
-                if current == 0:
-                    g0 += wc * h
-                if blend_t:
-                    y = x[xi]
-                    if current != 0:
-                        y = states[base + rem]
-                    xp = wc * y
-                    for n in range(NB):
-                        p = window_pos(n, kk)
-                        rr = r + (p // k - half) * d
-                        cc = col + (p % k - half) * d
-                        inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-                        if inside or zeros == 0:
-                            nb = clampi(rr, H) * W + clampi(cc, W)
-                            a_ch = n
-                            if derived == 0:
-                                a_ch = p
-                            w = aff[a_base + a_ch * P]
-                            if has_conf != 0:
-                                w = w * conf[b * P + nb]
-                            xp += w * states[base + nb]
                     gs += w_s * g
-                    gw += (sparse[xi] - xp) * g
+                    gw += (sp - xp) * g
             gS0 = grad_x[xi]
             gx = gS0
             if pre_blend:
                 gs += w_s * gS0
-                gw += (sparse[xi] - x[xi]) * gS0
+                gw += (sp - xv) * gS0
                 gx = (one - w_s) * gS0
-            grad_x[xi] = gx + g0
+            grad_x[xi] = wp.where(current == 0, gx + g0, gx)
             if has_sparse != 0:
                 grad_sparse[xi] = gs
         if has_sparse != 0:
             grad_sw[b * P + rem] = gw
+        if derived == 0:
+            grad_aff[a_base + centre * P] = gc
+        for n in range(NB):
+            p = window_pos(n, kk)
+            e = wp.where(derived != 0, G[n] - gc, G[n])
+            qn = one
+            if has_conf != 0:
+                nb = nbs[n]
+                q = conf[b * P + wp.max(nb, -1 - nb)]
+                if wp.static(zeros != 0):
+                    q = wp.where(nb >= 0, q, zero)
+                qn = q
+                E[(b * NB + n) * P + rem] = e
+            grad_aff[a_base + (n + (1 - derived) * (p - n)) * P] = e * qn
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @KERNEL
     def confidence_grad(aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_conf: wp.array(dtype=dtype),
                         H: int, W: int, K: int, d: int, derived: int):
         tid = wp.tid()
@@ -334,15 +445,13 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             p = window_pos(n, kk)
             dy = (p // k - half) * d
             dx = (p % k - half) * d
-            a_ch = n
-            if derived == 0:
-                a_ch = p
-            if zeros != 0:
+            a_ch = n + (1 - derived) * (p - n)
+            if wp.static(zeros != 0):
                 ri = r - dy
                 ci = col - dx
-                if ri >= 0 and ri < H and ci >= 0 and ci < W:
-                    src = ri * W + ci
-                    total += aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src]
+                inside = ri >= 0 and ri < H and ci >= 0 and ci < W
+                src = clampi(ri, H) * W + clampi(ci, W)
+                total += wp.where(inside, aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src], dtype(0.0))
             else:
                 for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
                     for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
@@ -353,6 +462,8 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     return {
         "blend": blend,
         "forward_step": forward_step,
+        "forward_fused": forward_fused,
+        "backward_fused": backward_fused,
         "centre_weight": centre_weight,
         "backward_step": backward_step,
         "accumulate": accumulate,

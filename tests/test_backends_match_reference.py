@@ -66,3 +66,18 @@ def test_half_precision_gradients_flow(backend):
     grads = torch.autograd.grad(out.float().sum(), tensors(inputs))
     for g, t in zip(grads, tensors(inputs)):
         assert g.dtype == torch.bfloat16 and g.shape == t.shape and torch.isfinite(g).all()
+
+
+@pytest.mark.skipif("warp" not in BACKENDS, reason="warp-lang not installed")
+@pytest.mark.parametrize("case", OPTION_CASES[::2] + FUSED_CASES, ids=lambda c: c.id)
+def test_warp_fused_kernels_match_reference(case, monkeypatch):
+    """The one-launch-per-call kernels the GPU uses (grid barrier between steps), run on Warp's
+    CPU device in one thread: their slot bookkeeping and sweep order against the reference."""
+    monkeypatch.setenv("SSPN_OPS_WARP_FUSED", "serial")
+    inputs = make_inputs(case, requires_grad=True)
+    ref = call(reference.dilated_propagate, inputs, case)
+    out = call(dilated_propagate, inputs, case, backend="warp")
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    for name, g_ref, g_out in zip([k for k, v in inputs.items() if v is not None], _grads(ref, inputs), _grads(out, inputs)):
+        g_ref = torch.zeros_like(inputs[name]) if g_ref is None else g_ref
+        torch.testing.assert_close(g_out, g_ref, rtol=0, atol=1e-9, msg=lambda m: f"gradient of {name}: {m}")

@@ -96,3 +96,24 @@ def test_half_precision_within_same_dtype_reference_error(backend, dtype):
     same = call(reference.dilated_propagate, inputs, case)
     assert out.dtype == dtype
     assert (out.float() - exact).abs().max() <= (same.float() - exact).abs().max() + torch.finfo(dtype).eps
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("fused", ["1", "0"])
+@pytest.mark.parametrize("shape", [(1, 1, 700, 1000), (2, 3, 61, 47)])
+def test_warp_fused_and_per_step_launches_match_reference(fused, shape, monkeypatch):
+    """Larger than one fused grid (700x1000 > 4 blocks x 256 threads x 132 SMs), so that each
+    thread takes several pixels per step; the barrier must not have timed out."""
+    from sspn_ops import warp_backend
+
+    monkeypatch.setenv("SSPN_OPS_WARP_FUSED", fused)
+    B, C, H, W = shape
+    case = Case(batch=B, channels=C, height=H, width=W, iterations=6, dilation=3)
+    inputs = make_inputs(case, device="cuda", requires_grad=True)
+    ref = call(reference.dilated_propagate, inputs, case)
+    out = call(dilated_propagate, inputs, case, backend="warp")
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    g = torch.randn_like(out)
+    for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
+        torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
+    assert warp_backend.barrier_failures() == 0

@@ -1,0 +1,61 @@
+"""Where the GPU time of a workload goes, kernel by kernel (torch.profiler), for one backend.
+
+Not a benchmark (no ratios): it answers "which kernels, how long each, how many launches" so
+that the next optimisation targets the right one. Run on the GPU machine:
+
+    python3 benchmarks/profile_gpu.py --impl warp --workload sspn --mode forward+backward
+    ncu --clock-control none -k regex:forward_step python3 benchmarks/profile_gpu.py --runs 1
+
+Prints one row per kernel name: launches per run, mean and total microseconds per run.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from sspn_ops.bench import make_step
+from sspn_ops.workloads import WORKLOADS
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--impl", default="warp", help="backend name, 'reference' or 'compiled'")
+    ap.add_argument("--workload", default="sspn", choices=sorted(WORKLOADS))
+    ap.add_argument("--mode", default="forward", choices=("forward", "forward+backward"))
+    ap.add_argument("--runs", type=int, default=20, help="profiled runs (after 3 warm-up runs)")
+    ap.add_argument("--height", type=int, default=640)
+    ap.add_argument("--width", type=int, default=960)
+    ap.add_argument("--batch", type=int, default=1)
+    args = ap.parse_args()
+    device = torch.device("cuda")
+    wl = WORKLOADS[args.workload]
+    inputs = wl.make_inputs(args.batch, args.height, args.width, device=device,
+                            requires_grad=args.mode != "forward")
+    step = make_step(wl, args.impl, args.mode, inputs, device)
+    for _ in range(3):
+        step()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(args.runs):
+            step()
+        torch.cuda.synchronize()
+    totals: dict = collections.defaultdict(lambda: [0, 0.0])
+    for ev in prof.events():
+        if ev.device_type == torch.autograd.DeviceType.CUDA:
+            name = ev.name if len(ev.name) < 70 else ev.name[:67] + "..."
+            totals[name][0] += 1
+            totals[name][1] += ev.device_time_total if hasattr(ev, "device_time_total") else ev.cuda_time_total
+    rows = sorted(totals.items(), key=lambda kv: -kv[1][1])
+    grand = sum(v[1] for v in totals.values()) / args.runs
+    print(f"{args.impl} {args.workload} {args.mode} {args.batch}x{args.height}x{args.width} on "
+          f"{torch.cuda.get_device_name()}: {grand:.1f} us of kernels per run")
+    print(f"{'kernel':70s} {'launches':>8s} {'mean us':>8s} {'us/run':>8s}")
+    for name, (n, us) in rows:
+        print(f"{name:70s} {n / args.runs:8.1f} {us / n:8.2f} {us / args.runs:8.1f}")
+
+
+if __name__ == "__main__":
+    main()
