@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("backends", help="list the backends and why any cannot run here")
+    from .completion_cli import add_completion_commands
+
+    add_completion_commands(sub)
     return parser
 
 
@@ -122,7 +125,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "bench":
         return _bench(args)
-    return _backends()
+    if args.command == "backends":
+        return _backends()
+    from .completion_cli import run_completion_command
+
+    return run_completion_command(args)
 
 
 if __name__ == "__main__":
