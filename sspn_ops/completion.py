@@ -41,7 +41,7 @@ IntOrList = Union[int, Sequence[int]]
 DEFAULT_LEVELS = 5
 DEFAULT_ITERATIONS = 20
 DEFAULT_DILATIONS = 1
-DEFAULT_SIGMA = 6.0
+DEFAULT_SIGMA = 3.0
 DEFAULT_SELF_WEIGHT = 0.5
 
 #: CSPN's schedule: 24 iterations at full resolution, dilation 1.

@@ -51,3 +51,118 @@ def test_bench_on_missing_cuda_device_says_so():
         pytest.skip("this machine has CUDA")
     with pytest.raises(SystemExit, match="torch sees no CUDA device"):
         main(["bench", "--device", "cuda", "--height", "8", "--width", "8"])
+
+
+# --- complete, demo, receptive-field -------------------------------------------------------
+
+def _scene_files(tmp_path, n=150):
+    cv2 = pytest.importorskip("cv2")
+    import numpy as np
+
+    from sspn_ops.demo_scene import room_scene
+    from sspn_ops.sampling import sift_keypoints
+
+    rgb, depth = room_scene(96, 128)
+    cv2.imwrite(str(tmp_path / "rgb.png"), rgb[..., ::-1])
+    cv2.imwrite(str(tmp_path / "gt.png"), np.rint(depth * 1000).astype(np.uint16))
+    pts = sift_keypoints(rgb, n)
+    np.save(tmp_path / "points.npy", np.column_stack([pts, depth[pts[:, 1], pts[:, 0]]]))
+    return rgb, depth
+
+
+def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    _, depth = _scene_files(tmp_path)
+    out = tmp_path / "dense"
+    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
+                 "--out", str(out), "--gt", str(tmp_path / "gt.png")]) == 0
+    text = capsys.readouterr().out
+    assert "wrote" in text and "REL" in text and "multigrid" in text
+    png = cv2.imread(str(tmp_path / "dense.png"), cv2.IMREAD_UNCHANGED)
+    npy = np.load(tmp_path / "dense.npy")
+    assert png.dtype == np.uint16 and png.shape == depth.shape and npy.shape == depth.shape
+    np.testing.assert_allclose(png / 1000.0, npy, atol=6e-4)
+    assert cv2.imread(str(tmp_path / "dense_preview.png")).shape == (96, 128, 3)
+    rel = float(text.split("multigrid")[1].split()[0])
+    assert rel < 0.15
+    # a sparse depth image with the KITTI scale, .npy output only
+    sp = np.zeros_like(depth)
+    sp[::9, ::9] = depth[::9, ::9]
+    cv2.imwrite(str(tmp_path / "sp.png"), np.rint(sp * 256).astype(np.uint16))
+    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "sp.png"), "--depth-scale", "kitti",
+                 "--out", str(tmp_path / "k.npy"), "--levels", "3", "--iterations", "5,5,5"]) == 0
+    assert np.abs(np.load(tmp_path / "k.npy") - depth).mean() < 0.3
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--rgb", "{t}/nope.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"], "rgb file not found"),
+    (["--rgb", "{t}/points.npy", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"], "could not be read as an image"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/empty.npy", "--out", "{t}/o.png"], "no valid sample"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/small.npy", "--out", "{t}/o.png"], "they must match"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.jpg"], "--out must end in .png or .npy"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/no/such/o.png"], "--out folder does not exist"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--depth-scale", "feet"], "depth scale must be"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--gt", "{t}/small.npy"], "--gt is 5x4"),
+    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--levels", "0"], "levels must be an integer >= 1"),
+])
+def test_complete_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
+    import numpy as np
+
+    _scene_files(tmp_path, n=40)
+    np.save(tmp_path / "empty.npy", np.zeros((96, 128), np.float32))
+    np.save(tmp_path / "small.npy", np.ones((4, 5), np.float32))
+    assert main(["complete"] + [a.format(t=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sspn-ops complete: error: ") and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_default_scene(tmp_path):
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("cv2")
+    # a subprocess: the main-job command as a user runs it, with its default figure path
+    result = subprocess.run([sys.executable, "-m", "sspn_ops", "demo", "--quiet", "--repeat", "1"], cwd=tmp_path,
+                            capture_output=True, text=True, check=True)
+    assert "built-in synthetic room, 640x480" in result.stdout
+    lines = {line.split("  ")[0]: line.split() for line in result.stdout.splitlines()}
+    cspn = next(v for k, v in lines.items() if k.startswith("CSPN schedule"))
+    mg = next(v for k, v in lines.items() if k.startswith("multigrid"))
+    rel_cspn, rel_mg = float(cspn[5]), float(mg[6])  # "CSPN schedule: 24 it, d=1  REL ..." / "multigrid: 5 levels x 20 it  REL"
+    assert rel_mg < 0.1 < rel_cspn
+    assert (tmp_path / "sspn_demo.png").stat().st_size > 10_000
+    assert "wrote sspn_demo.png" in result.stdout
+
+
+def test_demo_on_a_real_frame(real_data, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    frame = real_data / "nyu_rcnn_depth_demo"
+    out = tmp_path / "f.png"
+    assert main(["demo", "--rgb", str(frame / "images.png"), "--depth", str(frame / "depth.png"), "--out", str(out),
+                 "--quiet", "--repeat", "1", "--points", "300", "--sampler", "fast"]) == 0
+    assert "images.png, 560x425" in capsys.readouterr().out and out.exists()
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--rgb", "x.png"], "--rgb and --depth go together"),
+    (["--points", "0"], "--points must be >= 1"),
+    (["--rgb", "{t}/missing.png", "--depth", "{t}/missing.png"], "rgb file not found"),
+    (["--out", "{t}/no/such/demo.png"], "--out folder does not exist"),
+])
+def test_demo_bad_input(tmp_path, capsys, argv, message):
+    assert main(["demo", "--quiet"] + [a.format(t=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sspn-ops demo: error: ") and message in err
+
+
+def test_receptive_field_measures_both_schedules(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "rf.png"
+    assert main(["receptive-field", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    # CSPN: 24 steps of dilation 1 reach a (2*24+1)^2 square exactly
+    assert "reaches 2401 px (widest row 49 px)" in text
+    ratio = float(text.split("area ratio SSPN / CSPN: ")[1].split("x")[0])
+    assert 93 <= ratio < 400 and out.exists()  # 191x measured; the paper says about 93x
+    assert main(["receptive-field", "--size", "100"]) == 2
+    assert "--size must be a multiple of 8" in capsys.readouterr().err
