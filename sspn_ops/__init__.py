@@ -3,13 +3,17 @@
     from sspn_ops import dilated_propagate
     out = dilated_propagate(depth, affinity, dilation=2, iterations=8, confidence=conf)
 
-Importing this package loads the compiled CPU extension if it is built and compiles nothing.
+Importing this package loads the compiled CPU extension if it is built and compiles nothing;
+OpenCV and matplotlib (depth completion, figures) are imported only when used.
 """
 from . import nn, reference
 from .affinity import normalize_affinity
 from .backends import available_backends
+from .completion import complete_depth
 from .deformable import deformable_propagate
+from .metrics import depth_metrics
 from .propagate import dilated_propagate
+from .sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
 from .schedule import coarse_to_fine_propagate, pool_sparse
 
 __version__ = "0.1.0"
@@ -17,10 +21,16 @@ __version__ = "0.1.0"
 __all__ = [
     "available_backends",
     "coarse_to_fine_propagate",
+    "complete_depth",
     "deformable_propagate",
+    "depth_metrics",
     "dilated_propagate",
+    "fast_keypoints",
     "nn",
     "normalize_affinity",
     "pool_sparse",
     "reference",
+    "sift_keypoints",
+    "sparse_from_depth",
+    "uniform_points",
 ]
