@@ -97,6 +97,74 @@ def register_propagate_ops(name: str, forward_impl: Callable, backward_impl: Cal
     return PropagateOps(forward, backward)
 
 
+@dataclass(frozen=True)
+class DeformableOps:
+    forward: object
+    backward: object
+
+    def run(self, x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor], sparse_weight: Optional[Tensor],
+            *, kernel_size: int, dilation: int, iterations: int, inject: str) -> Tensor:
+        """Half precision computed in float32; states saved only when a gradient will be asked for."""
+        ts, needs_grad = prepare_inputs(x, affinity, offset, sparse, sparse_weight)
+        out, _ = self.forward(*ts, kernel_size, dilation, iterations, inject, needs_grad)
+        return out.to(x.dtype)
+
+
+def register_deformable_ops(name: str, forward_impl: Callable, backward_impl: Callable, device_types=None) -> DeformableOps:
+    """Registers ``sspn_ops::deformable_propagate_<name>`` and its ``_backward``:
+
+        forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject,
+                save_states) -> (out (B,C,H,W), states (2,iterations,B,C,H,W) or (0,)),
+        states[0][t] the input of step t (after a before-blend), states[1][t] its output;
+        backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kernel_size, dilation,
+                 iterations, inject) -> gradients of (x, affinity, offset, sparse, sparse_weight),
+        absent inputs' as (0,) tensors.
+    """
+
+    @torch.library.custom_op(f"sspn_ops::deformable_propagate_{name}", mutates_args=(), device_types=device_types)
+    def forward(x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor], sparse_weight: Optional[Tensor],
+                kernel_size: int, dilation: int, iterations: int, inject: str, save_states: bool) -> tuple[Tensor, Tensor]:
+        return forward_impl(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject,
+                            save_states)
+
+    @forward.register_fake
+    def _(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, save_states):
+        return x.new_empty(x.shape), x.new_empty((2, iterations, *x.shape)) if save_states else x.new_empty(0)
+
+    @torch.library.custom_op(f"sspn_ops::deformable_propagate_{name}_backward", mutates_args=(), device_types=device_types)
+    def backward(grad_out: Tensor, x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor],
+                 sparse_weight: Optional[Tensor], states: Tensor, kernel_size: int, dilation: int, iterations: int,
+                 inject: str) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        if states.numel() == 0 and iterations > 0 and x.numel() > 0:
+            _, states = forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, True)
+        if states.numel() == 0:
+            states = x.new_empty((2, iterations, *x.shape))
+        return backward_impl(grad_out, x, affinity, offset, sparse, sparse_weight, states, kernel_size, dilation,
+                             iterations, inject)
+
+    @backward.register_fake
+    def _(grad_out, x, affinity, offset, sparse, sparse_weight, states, kernel_size, dilation, iterations, inject):
+        def like(t):
+            return t.new_empty(t.shape) if t is not None else x.new_empty(0)
+
+        return like(x), like(affinity), like(offset), like(sparse), like(sparse_weight)
+
+    def setup_context(ctx, inputs, output):
+        x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, _ = inputs
+        ctx.save_for_backward(x, affinity, offset, sparse, sparse_weight, output[1])
+        ctx.options = (kernel_size, dilation, iterations, inject)
+        ctx.mark_non_differentiable(output[1])
+
+    def autograd_backward(ctx, grad_out, _grad_states):
+        x, affinity, offset, sparse, sparse_weight, states = ctx.saved_tensors
+        gx, ga, go, gs, gsw = backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, *ctx.options)
+        return (gx, ga, go, gs if sparse is not None else None, gsw if sparse_weight is not None else None,
+                None, None, None, None, None)
+
+    torch.library.register_autograd(f"sspn_ops::deformable_propagate_{name}", autograd_backward, setup_context=setup_context)
+    return DeformableOps(forward, backward)
+
+
 def empty_like_or_none(t: Optional[Tensor]) -> Optional[Tensor]:
     return None if t is None else torch.empty_like(t, memory_format=torch.contiguous_format)
 

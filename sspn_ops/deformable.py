@@ -1,7 +1,7 @@
 """``deformable_propagate``: NLSPN-style propagation at learned offsets.
 
-Backends: ``cpu`` (csrc/deformable.cpp) and ``reference``; the Warp kernels are still to come,
-and asking for them says so.
+Backends: ``cpu`` (csrc/deformable.cpp), ``warp`` (deformable_warp.py: CUDA, and Warp's CPU
+device for tests) and ``reference``.
 """
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ from typing import Optional
 
 from torch import Tensor
 
-from . import cpu_backend, deformable_cpu, reference
+from . import cpu_backend, deformable_cpu, reference, warp_backend
 from .backends import BACKENDS
 from .contract import check_deformable_args
 
-IMPLEMENTED = ("cpu", "reference")
+IMPLEMENTED = ("cpu", "warp", "reference")
 
 
 def deformable_propagate(
@@ -39,8 +39,9 @@ def deformable_propagate(
         kernel_size, dilation, iterations: as dilated_propagate.
         sparse, sparse_weight: (B,C,H,W), (B,1,H,W) or both None; blended "before" each step
             (NLSPN's preserve_input, not after the last) or "after" each step.
-        backend: None (``cpu`` for CPU tensors when the extension is built, else the
-            reference), "cpu" or "reference".
+        backend: None (``cpu`` for CPU tensors when the extension is built, ``warp`` for CUDA
+            tensors when warp-lang is installed, else the reference), "cpu", "warp" or
+            "reference".
 
     Returns:
         (B,C,H,W), differentiable in x, affinity, offset, sparse and sparse_weight.
@@ -53,11 +54,21 @@ def deformable_propagate(
         raise ValueError(f"backend must be one of {tuple(BACKENDS)} or None, got {backend!r}")
     check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
                           sparse=sparse, sparse_weight=sparse_weight, inject=inject)
-    fused_ok = cpu_backend.IMPORT_ERROR is None and x.device.type == "cpu"
-    if backend == "cpu" and not fused_ok:
+    cpu_ok = cpu_backend.IMPORT_ERROR is None and x.device.type == "cpu"
+    warp_ok = warp_backend.IMPORT_ERROR is None and x.device.type in ("cpu", "cuda")
+    if backend == "cpu" and not cpu_ok:
         reason = cpu_backend.IMPORT_ERROR or f"it runs on cpu tensors, but the inputs are on {x.device}"
         raise ValueError(f"backend 'cpu' cannot run: {reason}")
+    if backend == "warp" and not warp_ok:
+        reason = warp_backend.IMPORT_ERROR or f"it runs on cuda and cpu tensors, but the inputs are on {x.device}"
+        raise ValueError(f"backend 'warp' cannot run: {reason}")
     options = dict(kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject)
-    if backend == "cpu" or (backend is None and fused_ok):
+    if backend is None:
+        backend = "cpu" if cpu_ok else "warp" if warp_ok and x.device.type == "cuda" else "reference"
+    if backend == "cpu":
         return deformable_cpu.run(x, affinity, offset, sparse, sparse_weight, **options)
+    if backend == "warp":
+        from . import deformable_warp  # imports nothing of Warp until a kernel runs
+
+        return deformable_warp.run(x, affinity, offset, sparse, sparse_weight, **options)
     return reference.deformable_unchecked(x, affinity, offset, sparse, sparse_weight, **options)

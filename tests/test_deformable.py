@@ -1,4 +1,4 @@
-"""deformable_propagate (reference backend so far) against a per-sample loop with DCN's rule."""
+"""deformable_propagate: every backend against a per-sample loop with DCN's rule, and against the reference."""
 import pytest
 import torch
 
@@ -39,7 +39,10 @@ def _inputs(k, B=2, C=1, H=5, W=6, seed=0, scale=1.5):
     return x, aff, off, sparse, sw
 
 
-BACKENDS = ["reference", "cpu"]
+from sspn_ops import warp_backend
+
+BACKENDS = ["reference", "cpu"] + (["warp"] if warp_backend.IMPORT_ERROR is None else [])
+FAST = [b for b in BACKENDS if b != "reference"]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -84,7 +87,6 @@ def test_gradients_to_x_affinity_and_offset(backend, inject):
     (dict(offset=torch.zeros(1, 17, 4, 4)), ValueError, r"offset has shape \(1, 17, 4, 4\), expected \(1, 18, 4, 4\)"),
     (dict(affinity=torch.zeros(1, 8, 4, 4)), ValueError, r"affinity has shape \(1, 8, 4, 4\), expected \(1, 9, 4, 4\)"),
     (dict(inject="never"), ValueError, r"inject must be one of \('after', 'before'\), got 'never'"),
-    (dict(backend="warp"), ValueError, r"backend 'warp' does not implement deformable_propagate yet"),
     (dict(backend="tpu"), ValueError, r"backend must be one of .* got 'tpu'"),
     (dict(kernel_size=4), ValueError, r"kernel_size must be odd"),
 ])
@@ -96,17 +98,20 @@ def test_bad_input(kwargs, exc, match):
         deformable_propagate(x, a, o, **args)
 
 
+@pytest.mark.parametrize("backend", FAST)
 @pytest.mark.parametrize("case", [dict(iterations=0), dict(iterations=1), dict(B=0), dict(H=1, W=1), dict(sparse=False),
-                                  dict(C=3, iterations=3)], ids=str)
-def test_cpu_equals_reference_forward_and_gradients(case):
+                                  dict(C=3, iterations=3), dict(inject="after", iterations=3)], ids=str)
+def test_backend_equals_reference_forward_and_gradients(backend, case):
     c = dict(case)
     use_sparse = c.pop("sparse", True)
     iterations = c.pop("iterations", 2)
+    inject = c.pop("inject", "before")
     x, aff, off, sparse, sw = _inputs(3, **{k: v for k, v in c.items()})
     ts = [t.requires_grad_() for t in (x, aff, off, sparse, sw)]
-    kw = dict(iterations=iterations, sparse=sparse if use_sparse else None, sparse_weight=sw if use_sparse else None)
+    kw = dict(iterations=iterations, sparse=sparse if use_sparse else None, sparse_weight=sw if use_sparse else None,
+              inject=inject)
     ref = deformable_propagate(x, aff, off, backend="reference", **kw)
-    got = deformable_propagate(x, aff, off, backend="cpu", **kw)
+    got = deformable_propagate(x, aff, off, backend=backend, **kw)
     torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
     if ref.numel():
         g = torch.randn_like(ref)
@@ -130,8 +135,11 @@ def test_cpu_backend_is_deterministic_across_thread_counts(threads):
             assert torch.equal(a, b)
 
 
-def test_opcheck_cpu_op():
+@pytest.mark.parametrize("backend", FAST)
+def test_opcheck(backend):
     x, aff, off, sparse, sw = _inputs(3, B=1, H=5, W=4)
+    if backend == "warp":
+        from sspn_ops import deformable_warp  # noqa: F401  (registers the op)
     for save in (False, True):
         args = (x.float(), aff.float(), off.float(), sparse.float(), sw.float(), 3, 1, 2, "before", save)
-        torch.library.opcheck(torch.ops.sspn_ops.deformable_propagate_cpu.default, args)
+        torch.library.opcheck(getattr(torch.ops.sspn_ops, f"deformable_propagate_{backend}").default, args)

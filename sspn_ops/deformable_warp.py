@@ -1,0 +1,153 @@
+"""The ``warp`` backend of ``deformable_propagate``: deformable_warp_kernels.py as custom ops.
+
+Launched on torch's current stream, buffers allocated by torch, no host synchronisation, on
+CUDA and on Warp's CPU device (serial; for tests). Blends between steps are single torch
+``lerp`` kernels. The backward is deterministic: the scatter of the state gradient to bilinear
+corners is computed as a gather over a per-call CSR list of the samples that read each pixel,
+sorted by sample (see deformable_warp_kernels.py).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from .custom_op import empty_like_or_none, or_empty, register_deformable_ops
+from .warp_backend import IMPORT_ERROR, _warp
+
+
+class _Launcher:
+    def __init__(self, like: Tensor, k: int):
+        wp = _warp()
+        from .deformable_warp_kernels import BLOCK, kernels
+
+        self.wp = wp
+        self.dtype = {torch.float32: wp.float32, torch.float64: wp.float64}[like.dtype]
+        self.device = wp.device_from_torch(like.device)
+        self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
+        self.k = kernels(self.dtype, k)
+        self.block = BLOCK
+
+    def arr(self, t: Tensor):
+        dtype = self.wp.int32 if t.dtype == torch.int32 else self.dtype
+        return self.wp.from_torch(t.reshape(-1), dtype=dtype, requires_grad=False, return_ctype=True)
+
+    def launch(self, name: str, dims: int, *args) -> None:
+        if dims == 0:
+            return
+        self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device, stream=self.stream,
+                       block_dim=self.block)
+
+
+def _check_int32(x: Tensor, k: int, iterations: int) -> None:
+    B, C, H, W = x.shape
+    largest = max(4 * B * H * W * k * k, 2 * max(iterations, 1) * x.numel())
+    if largest >= 2**31:
+        raise ValueError(f"the warp backend indexes with 32-bit offsets; this call needs {largest} entries "
+                         f"(x {tuple(x.shape)}, kernel_size {k}, {iterations} iterations): split the batch")
+
+
+def _blend(t: Tensor, sparse: Tensor, sw: Tensor, out: Optional[Tensor] = None) -> Tensor:
+    # sw * sparse + (1 - sw) * t in one kernel
+    return torch.lerp(t, sparse, sw.expand_as(t), out=out) if out is not None else torch.lerp(t, sparse, sw.expand_as(t))
+
+
+def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, save_states):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    x, affinity, offset = x.contiguous(), affinity.contiguous(), offset.contiguous()
+    B, C, H, W = x.shape
+    T = iterations
+    states = x.new_empty((2, T, *x.shape)) if save_states else x.new_empty(0)
+    if T == 0 or x.numel() == 0:
+        return x.clone(), states
+    _check_int32(x, kernel_size, T)
+    L = _Launcher(x, kernel_size)
+    before = sparse is not None and inject == "before"
+    after = sparse is not None and inject == "after"
+    a_aff, a_off = L.arr(affinity), L.arr(offset)
+    n = x.numel()
+    prev = x
+    work = None if save_states else x.new_empty((2, *x.shape))  # S_t and y_t when nothing is saved
+    flat_states = L.arr(states) if save_states else None
+    for t in range(T):
+        if save_states:
+            S = states[0, t]
+            _blend(prev, sparse, sparse_weight, out=S) if before else S.copy_(prev)
+            a_S, s_base = flat_states, t * n
+            y, a_y, y_base = states[1, t], flat_states, (T + t) * n
+        else:
+            S = _blend(prev, sparse, sparse_weight, out=work[0]) if before else prev
+            a_S, s_base = L.arr(S), 0
+            y = work[1] if S.data_ptr() != work[1].data_ptr() else work[0]
+            a_y, y_base = L.arr(y), 0
+        L.launch("step", B * H * W, a_S, s_base, a_aff, a_off, a_y, y_base, B, C, H, W, dilation)
+        prev = _blend(y, sparse, sparse_weight) if after else y
+    # Without an after-blend the result is a view of a work or state buffer: outputs own theirs.
+    return (prev if after else prev.clone()), states
+
+
+def _csr(L: _Launcher, offset: Tensor, B: int, H: int, W: int, dilation: int):
+    """The samples that read each pixel: rowptr (B*P+1,), entry codes sorted within each row."""
+    P = B * H * W
+    kk = offset.shape[1] // 2
+    dev = offset.device
+    counts = torch.zeros(P, dtype=torch.int32, device=dev)
+    a_off = L.arr(offset)
+    L.launch("count_targets", P, a_off, L.arr(counts), B, H, W, dilation)
+    rowptr = torch.zeros(P + 1, dtype=torch.int32, device=dev)
+    torch.cumsum(counts, 0, dtype=torch.int32, out=rowptr[1:])
+    # Sized for every corner inside the image: the real count is on the device, and reading it
+    # would synchronise.
+    ent = torch.empty(P * kk * 4, dtype=torch.int32, device=dev)
+    cursor = torch.zeros(P, dtype=torch.int32, device=dev)
+    L.launch("fill_entries", P, a_off, L.arr(rowptr), L.arr(cursor), L.arr(ent), B, H, W, dilation)
+    L.launch("sort_rows", P, L.arr(rowptr), L.arr(ent))
+    return rowptr, ent
+
+
+def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kernel_size, dilation, iterations, inject):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    grad_out, x, affinity, offset, states = (t.contiguous() for t in (grad_out, x, affinity, offset, states))
+    B, C, H, W = x.shape
+    T = iterations
+    ga, go = torch.zeros_like(affinity), torch.zeros_like(offset)
+    gs = None if sparse is None else torch.zeros_like(sparse)
+    gsw = None if sparse_weight is None else torch.zeros_like(sparse_weight)
+    if T == 0 or x.numel() == 0:
+        return grad_out.clone(), ga, go, or_empty(gs, x), or_empty(gsw, x)
+    _check_int32(x, kernel_size, T)
+    L = _Launcher(x, kernel_size)
+    before = sparse is not None and inject == "before"
+    after = sparse is not None and inject == "after"
+    n = x.numel()
+    rowptr, ent = _csr(L, offset, B, H, W, dilation)
+    a_aff, a_off, a_ga, a_go = L.arr(affinity), L.arr(offset), L.arr(ga), L.arr(go)
+    a_rowptr, a_ent, a_states = L.arr(rowptr), L.arr(ent), L.arr(states)
+    gS = torch.empty_like(x)
+    a_gS = L.arr(gS)
+    g = grad_out
+    for t in range(T - 1, -1, -1):
+        y = states[1, t]
+        if after:  # through the blend after step t
+            gsw += ((sparse - y) * g).sum(1, keepdim=True)
+            gs += sparse_weight * g
+            g = (1 - sparse_weight) * g
+        h = g.contiguous()
+        a_h = L.arr(h)
+        L.launch("param_grad", B * H * W, a_states, t * n, a_h, a_aff, a_off, a_ga, a_go, B, C, H, W, dilation)
+        L.launch("gather_grad", B * H * W, a_h, a_rowptr, a_ent, a_aff, a_off, a_gS, B, C, H, W, dilation)
+        if before:  # S_t = blend(x_t), x_t = y_{t-1} (or x)
+            xt = x if t == 0 else states[1, t - 1]
+            gs += sparse_weight * gS
+            gsw += ((sparse - xt) * gS).sum(1, keepdim=True)
+            g = (1 - sparse_weight) * gS
+        else:
+            g = gS.clone()
+    return g, ga, go, or_empty(gs, x), or_empty(gsw, x)
+
+
+OPS = register_deformable_ops("warp", _forward, _backward)
+run = OPS.run

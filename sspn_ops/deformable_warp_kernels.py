@@ -1,0 +1,234 @@
+"""NVIDIA Warp kernels of deformable propagation (the maths of csrc/deformable.cpp).
+
+The forward is a gather (one thread per pixel). The gradient with respect to the propagated
+state is a scatter to the bilinear corners of every sample; to keep it deterministic without
+atomics on floats, the backward first builds the transpose of the sampling pattern as a CSR
+list (per target pixel, the samples that read it, in a fixed order): the offsets do not change
+from step to step, so the list is built once per call and every step is then a gather.
+
+Entry codes: e = ((b*P + pixel) * kk + pos) * 4 + corner, corners 00, 01, 10, 11 (row, column).
+Arrays are flat 1-D views of contiguous tensors, indexed with 32-bit offsets; states live in one
+(2, T, B, C, H, W) buffer ([0][t] = S_t, the input of step t; [1][t] = y_t, its output).
+"""
+# No "from __future__ import annotations": Warp reads the annotations as objects, and those of
+# the kernels defined in kernels() refer to its local dtype.
+import functools
+
+import warp as wp
+
+BLOCK = 256
+_OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
+KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **_OPTIONS)
+
+
+@functools.lru_cache(maxsize=None)
+def kernels(dtype, k: int) -> dict:
+    """The kernels for one float type and kernel size, built on first use."""
+    kk = k * k
+    half = k // 2
+
+    @wp.func
+    def sample(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, P: int, d: int):
+        """Sample position of window position `pos` of pixel (r, col): (y, x)."""
+        o = (b * 2 * kk + 2 * pos) * P + pix
+        py = dtype(r + (pos // k - half) * d) + off[o]
+        px = dtype(col + (pos % k - half) * d) + off[o + P]
+        return wp.vector(py, px)
+
+    @wp.func
+    def corner_ok(yy: int, xx: int, H: int, W: int) -> int:
+        if yy >= 0 and yy < H and xx >= 0 and xx < W:
+            return 1
+        return 0
+
+    @KERNEL
+    def step(S: wp.array(dtype=dtype), s_base: int, aff: wp.array(dtype=dtype), off: wp.array(dtype=dtype),
+             y: wp.array(dtype=dtype), y_base: int, B: int, C: int, H: int, W: int, d: int):
+        # y(p) = sum_pos a_pos(p) * bilinear(S, p + p_pos + offset_pos(p)), corners outside 0.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        pix = tid - b * P
+        r = pix // W
+        col = pix - r * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        for ch in range(C):
+            plane = s_base + (b * C + ch) * P
+            acc = zero
+            for pos in range(kk):
+                s = sample(off, b, pix, r, col, pos, P, d)
+                fy = wp.floor(s[0])
+                fx = wp.floor(s[1])
+                ly = s[0] - fy
+                lx = s[1] - fx
+                y0 = int(fy)
+                x0 = int(fx)
+                v = zero
+                for c in range(4):
+                    yy = y0 + c // 2
+                    xx = x0 + c % 2
+                    wy = wp.where(c // 2 == 0, one - ly, ly)
+                    wx = wp.where(c % 2 == 0, one - lx, lx)
+                    ok = corner_ok(yy, xx, H, W)
+                    val = S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)]
+                    v += wp.where(ok != 0, wy * wx * val, zero)
+                acc += aff[(b * kk + pos) * P + pix] * v
+            y[y_base + (b * C + ch) * P + pix] = acc
+
+    @KERNEL
+    def param_grad(S: wp.array(dtype=dtype), s_base: int, h: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
+                   off: wp.array(dtype=dtype), ga: wp.array(dtype=dtype), go: wp.array(dtype=dtype), B: int, C: int,
+                   H: int, W: int, d: int):
+        # Own-pixel gradients of one step, added to ga (B,kk,H,W) and go (B,2kk,H,W): each
+        # element has one owner thread, so the sums are deterministic.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        pix = tid - b * P
+        r = pix // W
+        col = pix - r * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        for pos in range(kk):
+            s = sample(off, b, pix, r, col, pos, P, d)
+            fy = wp.floor(s[0])
+            fx = wp.floor(s[1])
+            ly = s[0] - fy
+            lx = s[1] - fx
+            y0 = int(fy)
+            x0 = int(fx)
+            a = aff[(b * kk + pos) * P + pix]
+            g_a = zero
+            g_y = zero
+            g_x = zero
+            for ch in range(C):
+                plane = s_base + (b * C + ch) * P
+                hv = h[(b * C + ch) * P + pix]
+                v = zero
+                vy = zero
+                vx = zero
+                for c in range(4):
+                    yy = y0 + c // 2
+                    xx = x0 + c % 2
+                    wy = wp.where(c // 2 == 0, one - ly, ly)
+                    wx = wp.where(c % 2 == 0, one - lx, lx)
+                    dwy = wp.where(c // 2 == 0, -one, one)  # d(wy)/dy
+                    dwx = wp.where(c % 2 == 0, -one, one)
+                    ok = corner_ok(yy, xx, H, W)
+                    val = wp.where(ok != 0, S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)], zero)
+                    v += wy * wx * val
+                    vy += dwy * wx * val
+                    vx += wy * dwx * val
+                g_a += hv * v
+                g_y += hv * a * vy
+                g_x += hv * a * vx
+            ga[(b * kk + pos) * P + pix] += g_a
+            go[(b * 2 * kk + 2 * pos) * P + pix] += g_y
+            go[(b * 2 * kk + 2 * pos + 1) * P + pix] += g_x
+
+    @KERNEL
+    def count_targets(off: wp.array(dtype=dtype), counts: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int):
+        # counts[b*P + j] = number of (pixel, pos, corner) samples that read pixel j (inside).
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        pix = tid - b * P
+        r = pix // W
+        col = pix - r * W
+        for pos in range(kk):
+            s = sample(off, b, pix, r, col, pos, P, d)
+            y0 = int(wp.floor(s[0]))
+            x0 = int(wp.floor(s[1]))
+            for c in range(4):
+                yy = y0 + c // 2
+                xx = x0 + c % 2
+                if corner_ok(yy, xx, H, W) != 0:
+                    wp.atomic_add(counts, b * P + yy * W + xx, 1)
+
+    @KERNEL
+    def fill_entries(off: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), cursor: wp.array(dtype=wp.int32),
+                     ent: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int):
+        # Integer atomics only hand out slots; sort_rows then fixes the order within each row.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        pix = tid - b * P
+        r = pix // W
+        col = pix - r * W
+        for pos in range(kk):
+            s = sample(off, b, pix, r, col, pos, P, d)
+            y0 = int(wp.floor(s[0]))
+            x0 = int(wp.floor(s[1]))
+            for c in range(4):
+                yy = y0 + c // 2
+                xx = x0 + c % 2
+                if corner_ok(yy, xx, H, W) != 0:
+                    row = b * P + yy * W + xx
+                    slot = rowptr[row] + wp.atomic_add(cursor, row, 1)
+                    ent[slot] = ((b * P + pix) * kk + pos) * 4 + c
+
+    @KERNEL
+    def sort_rows(rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32)):
+        # Heapsort of one row's entry codes (in place, O(n log n) even for a row that many
+        # samples read): the summation order of gather_grad is then fixed.
+        row = wp.tid()
+        lo = rowptr[row]
+        n = rowptr[row + 1] - lo
+        start = n // 2 - 1
+        end = n
+        while end > 1:
+            if start >= 0:
+                root = start
+                start -= 1
+            else:
+                end -= 1
+                tmp = ent[lo + end]
+                ent[lo + end] = ent[lo]
+                ent[lo] = tmp
+                root = 0
+            # sift down
+            while 2 * root + 1 < end:
+                child = 2 * root + 1
+                if child + 1 < end and ent[lo + child] < ent[lo + child + 1]:
+                    child += 1
+                if ent[lo + root] < ent[lo + child]:
+                    tmp = ent[lo + root]
+                    ent[lo + root] = ent[lo + child]
+                    ent[lo + child] = tmp
+                    root = child
+                else:
+                    root = end  # done
+
+    @KERNEL
+    def gather_grad(h: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32),
+                    aff: wp.array(dtype=dtype), off: wp.array(dtype=dtype), gS: wp.array(dtype=dtype), B: int, C: int,
+                    H: int, W: int, d: int):
+        # dL/dS(j) = sum over the samples e that read j of a(e) * corner weight(e) * h(source(e)).
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        j = tid - b * P
+        one = dtype(1.0)
+        lo = rowptr[tid]
+        hi = rowptr[tid + 1]
+        for ch in range(C):
+            total = dtype(0.0)
+            for slot in range(lo, hi):
+                e = ent[slot]
+                c = e % 4
+                sp = e // 4  # (b*P + pixel) * kk + pos
+                pos = sp % kk
+                src = sp // kk - b * P
+                r = src // W
+                col = src - r * W
+                s = sample(off, b, src, r, col, pos, P, d)
+                ly = s[0] - wp.floor(s[0])
+                lx = s[1] - wp.floor(s[1])
+                wy = wp.where(c // 2 == 0, one - ly, ly)
+                wx = wp.where(c % 2 == 0, one - lx, lx)
+                total += aff[(b * kk + pos) * P + src] * wy * wx * h[(b * C + ch) * P + src]
+            gS[(b * C + ch) * P + j] = total
+
+    return {"step": step, "param_grad": param_grad, "count_targets": count_targets, "fill_entries": fill_entries,
+            "sort_rows": sort_rows, "gather_grad": gather_grad}
