@@ -117,3 +117,75 @@ def test_warp_fused_and_per_step_launches_match_reference(fused, shape, monkeypa
     for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
         torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
     assert warp_backend.barrier_failures() == 0
+
+
+def _deformable_inputs(B=2, C=2, H=37, W=29, k=3, device="cuda", dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    aff = torch.rand(B, k * k, H, W, generator=g, dtype=dtype) / (k * k)
+    off = 2 * torch.randn(B, 2 * k * k, H, W, generator=g, dtype=dtype)
+    sw = (torch.rand(B, 1, H, W, generator=g, dtype=dtype) < 0.3).to(dtype)
+    sparse = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    return [t.to(device) for t in (x, aff, off, sparse, sw)]
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("k,d,inject", [(3, 1, "before"), (3, 2, "after"), (5, 1, "before")])
+def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, inject):
+    from sspn_ops import deformable_propagate
+
+    ts = [t.requires_grad_() for t in _deformable_inputs(k=k)]
+    x, aff, off, sparse, sw = ts
+    kw = dict(kernel_size=k, dilation=d, iterations=3, sparse=sparse, sparse_weight=sw, inject=inject)
+    ref = deformable_propagate(x, aff, off, backend="reference", **kw)
+    runs = []
+    for _ in range(2):
+        out = deformable_propagate(x, aff, off, backend="warp", **kw)
+        g = torch.ones_like(out)
+        runs.append([out] + list(torch.autograd.grad(out, ts, g)))
+    torch.testing.assert_close(runs[0][0], ref, rtol=0, atol=1e-12)
+    for got, want in zip(runs[0][1:], torch.autograd.grad(ref, ts, torch.ones_like(ref))):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-9)
+    for a, b in zip(runs[0], runs[1]):
+        assert torch.equal(a, b), "the warp deformable backward must be deterministic"
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("k,d", [(3, 1), (3, 2), (5, 1)])
+def test_deformable_step_equals_torchvision_deform_conv2d(k, d):
+    torchvision = pytest.importorskip("torchvision")
+    from sspn_ops import deformable_propagate
+
+    x, aff, off, _, _ = _deformable_inputs(k=k, dtype=torch.float32)
+    ts = [t.requires_grad_() for t in (x, aff, off)]
+    C = x.shape[1]
+    want = torchvision.ops.deform_conv2d(x, off, torch.ones(C, 1, k, k, device="cuda"), padding=d * (k // 2),
+                                         dilation=d, mask=aff)
+    got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=1, backend="warp")
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    g = torch.randn_like(want)
+    for a, b in zip(torch.autograd.grad(got, ts, g), torch.autograd.grad(want, ts, g)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+def test_deformable_warp_opcheck_and_graph_capture_on_cuda():
+    from sspn_ops import deformable_propagate, deformable_warp
+
+    x, aff, off, sparse, sw = _deformable_inputs(B=1, C=1, H=9, W=8, dtype=torch.float32)
+    torch.library.opcheck(torch.ops.sspn_ops.deformable_propagate_warp.default,
+                          (x, aff, off, sparse, sw, 3, 1, 2, "before", True))
+    out = torch.empty_like(x)
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        out.copy_(deformable_propagate(x, aff, off, iterations=4, sparse=sparse, sparse_weight=sw, backend="warp"))
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=s):
+            out.copy_(deformable_propagate(x, aff, off, iterations=4, sparse=sparse, sparse_weight=sw, backend="warp"))
+    torch.cuda.current_stream().wait_stream(s)
+    x.mul_(0.5)
+    graph.replay()
+    torch.cuda.synchronize()
+    want = deformable_propagate(x, aff, off, iterations=4, sparse=sparse, sparse_weight=sw, backend="reference")
+    torch.testing.assert_close(out, want, rtol=1e-5, atol=1e-6)
