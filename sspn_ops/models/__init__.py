@@ -1,0 +1,42 @@
+"""Depth-completion models on one ResNet34 U-Net backbone: ``SSPN``, ``CSPN``, ``NLSPN``.
+
+    from sspn_ops.models import build_model
+    model = build_model("sspn", backend=None)        # or "cspn", "nlspn"; backend="reference"
+    out = model(rgb, sparse, mask)                   # out["depth"] (B,1,H,W) metres
+
+Every model takes rgb (B,3,H,W) in [0, 1], sparse depth (B,1,H,W) in metres and its mask
+(B,1,H,W), optionally normals, and returns a dict with ``depth`` (the finest prediction),
+``scales`` (predictions coarse to fine, for the multi-scale loss) and ``initial``.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from .cspn import CSPN
+from .nlspn import NLSPN
+from .resnet import ResNet34Encoder, load_torchvision_resnet34
+from .sspn import SSPN
+from .unet import UNet
+
+#: The paper's parameter counts (Sparse SPN, CVPR 2023), millions.
+PAPER_PARAMETERS_M = {"sspn": 27.04, "cspn": 26.85, "nlspn": 26.88}
+MODELS: dict[str, type] = {"sspn": SSPN, "cspn": CSPN, "nlspn": NLSPN}
+
+
+def build_model(name: str, **kwargs: Any) -> nn.Module:
+    """Builds ``name`` (one of :data:`MODELS`: sspn, cspn, nlspn) with the model's keyword arguments
+    (normals, max_depth, iterations, backend)."""
+    if not isinstance(name, str) or name.lower() not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {name!r}")
+    return MODELS[name.lower()](**kwargs)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = ["CSPN", "MODELS", "NLSPN", "PAPER_PARAMETERS_M", "ResNet34Encoder", "SSPN", "UNet", "build_model",
+           "count_parameters", "load_torchvision_resnet34"]
