@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One call on the GPU machine (see README, "GPU"): builds the extension in place, then runs the
-# stages named as arguments, logs under $OUT. Stages: tests, bench-sspn, bench-train, bench-cspn.
+# stages named as arguments, logs under $OUT. Stages: tests, profile, bench-sspn, bench-train,
+# bench-cspn, deformable, completion, models.
 set -uo pipefail
 OUT="${OUT:-/tmp/out}"
 mkdir -p "$OUT"
@@ -23,6 +24,17 @@ for stage in "$@"; do
     bench-cspn)
       python3 -m sspn_ops bench --device cuda --workloads cspn --repeat 100 --warmup 5 --quiet \
         --json "$OUT/bench_cspn.json" 2>&1 | tee "$OUT/bench_cspn.txt" ;;
+    profile)
+      for fused in 1 0; do for mode in forward forward+backward; do
+        SSPN_OPS_WARP_FUSED=$fused python3 benchmarks/profile_gpu.py --impl warp+graph --mode $mode 2>&1 \
+          | grep -v Warning | grep -v _warn_once | tee -a "$OUT/profile.txt" | head -12
+      done; done ;;
+    deformable)
+      python3 benchmarks/deformable_gpu.py --repeat 30 2>&1 | tee "$OUT/deformable.txt" ;;
+    completion)
+      python3 benchmarks/completion_speed.py --device cuda 2>&1 | tee "$OUT/completion.txt" ;;
+    models)
+      python3 benchmarks/model_speed.py --device cuda 2>&1 | tee "$OUT/models.txt" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done
