@@ -1,0 +1,104 @@
+"""The part every depth-completion dataset shares: crop, resize, sample, augment, to tensors.
+
+A subclass lists its frames and implements ``load(index) -> (rgb, gt, lidar)``: rgb (H,W,3)
+uint8, gt (H,W) float32 metres (0 = invalid), lidar (H,W) float32 metres or None. An item is a
+dict of float32 tensors: ``rgb`` (3,h,w) in [0, 1], ``sparse`` (1,h,w) metres, ``mask`` (1,h,w)
+1 at samples, ``gt`` (1,h,w) metres, and ``index``.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .augment import Augmentation
+from .sampler import SparseSampler
+
+CROPS = ("center", "bottom")
+
+
+def crop_box(shape: tuple[int, int], crop: tuple[int, int], where: str) -> tuple[int, int]:
+    """Top-left (row, col) of an (h, w) crop of an (H, W) image: centred, or bottom rows centred horizontally."""
+    H, W = shape
+    h, w = crop
+    if h > H or w > W:
+        raise ValueError(f"crop {h}x{w} (HxW) is larger than the {H}x{W} frame")
+    top = (H - h) // 2 if where == "center" else H - h
+    return top, (W - w) // 2
+
+
+def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    import cv2
+
+    h, w = size
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+class DepthFrames(Dataset):
+    """Base class. Args:
+        crop: (h, w) crop, or None for the whole frame; ``crop_at`` "center" or "bottom".
+        size: (h, w) to resize to after cropping (image by area, depth by nearest), or None.
+        sampler: a :class:`SparseSampler` (default: keypoint, 800 points).
+        augment: an :class:`Augmentation` for training, or None (evaluation).
+        seed: with the epoch (:meth:`set_epoch`) and the index, seeds random sampling and augmentation.
+    """
+
+    def __init__(self, *, crop: Optional[tuple[int, int]] = None, crop_at: str = "center",
+                 size: Optional[tuple[int, int]] = None, sampler: Optional[SparseSampler] = None,
+                 augment: Optional[Augmentation] = None, seed: int = 0):
+        if crop_at not in CROPS:
+            raise ValueError(f"crop_at must be one of {CROPS}, got {crop_at!r}")
+        for name, v in (("crop", crop), ("size", size)):
+            if v is not None and (len(v) != 2 or any(not isinstance(s, int) or s < 1 for s in v)):
+                raise ValueError(f"{name} must be (height, width) in pixels, got {v!r}")
+        self.crop, self.crop_at, self.size = crop, crop_at, size
+        self.sampler = sampler or SparseSampler()
+        self.augment, self.seed, self.epoch = augment, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Random sampling and augmentation depend on the epoch (set it before each epoch's iteration)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    names: list[str] = []
+
+    def load(self, index: int) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+        raise NotImplementedError
+
+    def prepare(self, index: int) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+        """The cropped and resized frame, before sampling and augmentation."""
+        rgb, gt, lidar = self.load(index)
+        if self.crop is not None:
+            top, left = crop_box(gt.shape, self.crop, self.crop_at)
+            h, w = self.crop
+            rgb, gt = rgb[top:top + h, left:left + w], gt[top:top + h, left:left + w]
+            lidar = None if lidar is None else lidar[top:top + h, left:left + w]
+        if self.size is not None:
+            rgb, gt = _resize(np.ascontiguousarray(rgb), self.size, False), _resize(np.ascontiguousarray(gt), self.size, True)
+            lidar = None if lidar is None else _resize(np.ascontiguousarray(lidar), self.size, True)
+        return np.ascontiguousarray(rgb), np.ascontiguousarray(gt, dtype=np.float32), lidar
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} frames")
+        rgb, gt, lidar = self.prepare(index)
+        training = self.augment is not None
+        # Evaluation draws the same random points every time; training new ones every epoch.
+        seed = tuple(s % 2**32 for s in (self.seed, self.epoch + 1 if training else 0, index))
+        key = f"{self.names[index]}|{self.crop}|{self.crop_at}|{self.size}"
+        sparse, mask = self.sampler(rgb, gt, key=key, seed=seed, lidar=lidar)
+        img = rgb.astype(np.float32) / 255.0
+        if training:
+            rng = np.random.default_rng(list(seed) + [1])
+            img, gt, sparse, mask = self.augment(rng, img, gt, sparse, mask)
+        return {
+            "rgb": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))),
+            "sparse": torch.from_numpy(sparse)[None].float(),
+            "mask": torch.from_numpy(mask)[None].float(),
+            "gt": torch.from_numpy(gt)[None].float(),
+            "index": index,
+        }

@@ -1,0 +1,59 @@
+"""NYUv2 in the sparse-to-dense h5 layout (Ma & Karaman): one .h5 per frame with ``rgb``
+(3,H,W) uint8 and ``depth`` (H,W) float metres; centre-cropped to 448x608 as the paper does.
+h5py is imported lazily."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+import numpy as np
+
+from .frames import DepthFrames
+
+NYU_CROP = (448, 608)
+
+
+def _h5py():
+    try:
+        import h5py
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("reading NYUv2 .h5 files needs h5py: pip install h5py (or pip install 'sspn_ops[train]')") from exc
+    return h5py
+
+
+class NYUv2H5(DepthFrames):
+    """Args: ``root``, a folder searched recursively for ``*.h5`` (e.g. ``nyudepthv2/train``), or
+    a list of .h5 files; the rest as :class:`DepthFrames` (crop defaults to 448x608, centred)."""
+
+    def __init__(self, root: Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]], *,
+                 crop: Optional[tuple[int, int]] = NYU_CROP, **kwargs):
+        super().__init__(crop=crop, crop_at="center", **kwargs)
+        if isinstance(root, (str, os.PathLike)):
+            p = Path(root)
+            if p.is_file():
+                files = [p]
+            elif p.is_dir():
+                files = sorted(p.rglob("*.h5"))
+            else:
+                raise FileNotFoundError(f"NYUv2 root not found: {str(p)!r}")
+        else:
+            files = [Path(f) for f in root]
+            for f in files:
+                if not f.is_file():
+                    raise FileNotFoundError(f"NYUv2 .h5 file not found: {str(f)!r}")
+        if not files:
+            raise FileNotFoundError(f"no .h5 files under {str(root)!r} (expected the sparse-to-dense NYUv2 layout)")
+        self.files = files
+        self.names = [str(f) for f in files]
+
+    def load(self, index: int):
+        with _h5py().File(self.files[index], "r") as f:
+            if "rgb" not in f or "depth" not in f:
+                raise ValueError(f"{self.files[index]}: expected datasets 'rgb' and 'depth', found {sorted(f)}")
+            rgb = np.asarray(f["rgb"])
+            depth = np.asarray(f["depth"], dtype=np.float32)
+        if rgb.ndim != 3 or rgb.shape[0] != 3 or rgb.shape[1:] != depth.shape:
+            raise ValueError(f"{self.files[index]}: expected rgb (3,H,W) and depth (H,W), got {rgb.shape} and {depth.shape}")
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+        return np.ascontiguousarray(rgb.transpose(1, 2, 0)).astype(np.uint8), depth, None
