@@ -289,12 +289,13 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
                 for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
                     step.set_param_at_index_from_ctype(i, v)
             step.launch(L.stream)
-    E = x.new_empty((B, kernel_size * kernel_size - 1, H, W)) if has_conf else None
     states4 = L.arr(states.contiguous())
-    L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, L.arr(ga),
-             L.arr(E), L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(inject == "after"), *flags)
+    a_ga = L.arr(ga)
+    L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, a_ga,
+             L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(inject == "after"), *flags)
     if has_conf:
-        L.launch("confidence_grad", dims, a_aff, L.arr(E), L.arr(gq), H, W, K, dilation, derived)
+        L.launch("confidence_grad", dims, a_aff, a_ga, L.arr(gq), H, W, K, dilation, derived)
+        L.launch("apply_confidence", dims, a_ga, a_q, H, W, K, dilation, derived)
     L.done()
     return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
 

@@ -336,7 +336,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), x: wp.array(dtype=dtype),
                    aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
                    sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
-                   grad_aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
+                   grad_aff: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
                    grad_sw: wp.array(dtype=dtype), T: int, B: int, C: int, H: int, W: int, K: int, d: int,
                    has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int):
         # Per pixel i, over all steps and channels, in one sweep (steps outer, neighbours
@@ -418,22 +418,18 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             grad_sw[b * P + rem] = gw
         if derived == 0:
             grad_aff[a_base + centre * P] = gc
+        # grad_affinity_n = E_n q_n; with a confidence, E_n is stored here unscaled, because
+        # confidence_grad needs it at other pixels, and apply_confidence multiplies afterwards
+        # (no separate E buffer: 8 planes less at the peak).
         for n in range(NB):
             p = window_pos(n, kk)
-            e = wp.where(derived != 0, G[n] - gc, G[n])
-            qn = one
-            if has_conf != 0:
-                nb = nbs[n]
-                q = conf[b * P + wp.max(nb, -1 - nb)]
-                if wp.static(zeros != 0):
-                    q = wp.where(nb >= 0, q, zero)
-                qn = q
-                E[(b * NB + n) * P + rem] = e
-            grad_aff[a_base + (n + (1 - derived) * (p - n)) * P] = e * qn
+            grad_aff[a_base + (n + (1 - derived) * (p - n)) * P] = wp.where(derived != 0, G[n] - gc, G[n])
 
     @KERNEL
     def confidence_grad(aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_conf: wp.array(dtype=dtype),
                         H: int, W: int, K: int, d: int, derived: int):
+        # dL/dq(j) = sum_n sum_{i reads j via n} a_n(i) E_n(i); E is laid out as the affinity
+        # (the unscaled grad_affinity accumulate wrote).
         tid = wp.tid()
         P = H * W
         b = tid // P
@@ -450,14 +446,35 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                 ri = r - dy
                 ci = col - dx
                 inside = ri >= 0 and ri < H and ci >= 0 and ci < W
-                src = clampi(ri, H) * W + clampi(ci, W)
-                total += wp.where(inside, aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src], dtype(0.0))
+                src = (b * K + a_ch) * P + clampi(ri, H) * W + clampi(ci, W)
+                total += wp.where(inside, aff[src] * E[src], dtype(0.0))
             else:
                 for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
                     for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
-                        src = ri * W + ci
-                        total += aff[(b * K + a_ch) * P + src] * E[(b * NB + n) * P + src]
+                        src = (b * K + a_ch) * P + ri * W + ci
+                        total += aff[src] * E[src]
         grad_conf[tid] = total
+
+    @KERNEL
+    def apply_confidence(grad_aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), H: int, W: int, K: int,
+                         d: int, derived: int):
+        # grad_affinity_n(i) = E_n(i) * q(i + off_n), in place (0 outside with zero padding).
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        rem = tid - b * P
+        r = rem // W
+        col = rem - r * W
+        for n in range(NB):
+            p = window_pos(n, kk)
+            rr = r + (p // k - half) * d
+            cc = col + (p % k - half) * d
+            inside = rr >= 0 and rr < H and cc >= 0 and cc < W
+            q = conf[b * P + clampi(rr, H) * W + clampi(cc, W)]
+            if wp.static(zeros != 0):
+                q = wp.where(inside, q, dtype(0.0))
+            i = (b * K + n + (1 - derived) * (p - n)) * P + rem
+            grad_aff[i] = grad_aff[i] * q
 
     return {
         "blend": blend,
@@ -468,4 +485,5 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         "backward_step": backward_step,
         "accumulate": accumulate,
         "confidence_grad": confidence_grad,
+        "apply_confidence": apply_confidence,
     }
