@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .completion_cli import add_completion_commands
 
     add_completion_commands(sub)
+    from .training_cli import add_training_commands
+
+    add_training_commands(sub)
     return parser
 
 
@@ -127,6 +130,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return _bench(args)
     if args.command == "backends":
         return _backends()
+    if args.command in ("train", "eval"):
+        from .training_cli import run_training_command
+
+        return run_training_command(args)
     from .completion_cli import run_completion_command
 
     return run_completion_command(args)

@@ -43,11 +43,13 @@ class DepthFrames(Dataset):
         sampler: a :class:`SparseSampler` (default: keypoint, 800 points).
         augment: an :class:`Augmentation` for training, or None (evaluation).
         seed: with the epoch (:meth:`set_epoch`) and the index, seeds random sampling and augmentation.
+        repeat: the frames are listed this many times per epoch (each copy with its own random
+            points and augmentation), for tiny sets such as an overfitting check.
     """
 
     def __init__(self, *, crop: Optional[tuple[int, int]] = None, crop_at: str = "center",
                  size: Optional[tuple[int, int]] = None, sampler: Optional[SparseSampler] = None,
-                 augment: Optional[Augmentation] = None, seed: int = 0):
+                 augment: Optional[Augmentation] = None, seed: int = 0, repeat: int = 1):
         if crop_at not in CROPS:
             raise ValueError(f"crop_at must be one of {CROPS}, got {crop_at!r}")
         for name, v in (("crop", crop), ("size", size)):
@@ -55,14 +57,16 @@ class DepthFrames(Dataset):
                 raise ValueError(f"{name} must be (height, width) in pixels, got {v!r}")
         self.crop, self.crop_at, self.size = crop, crop_at, size
         self.sampler = sampler or SparseSampler()
-        self.augment, self.seed, self.epoch = augment, seed, 0
+        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+            raise ValueError(f"repeat must be an integer >= 1, got {repeat!r}")
+        self.augment, self.seed, self.epoch, self.repeat = augment, seed, 0, repeat
 
     def set_epoch(self, epoch: int) -> None:
         """Random sampling and augmentation depend on the epoch (set it before each epoch's iteration)."""
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return len(self.names)
+        return len(self.names) * self.repeat
 
     names: list[str] = []
 
@@ -85,10 +89,11 @@ class DepthFrames(Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} frames")
+        sample, index = index, index % len(self.names)
         rgb, gt, lidar = self.prepare(index)
         training = self.augment is not None
         # Evaluation draws the same random points every time; training new ones every epoch.
-        seed = tuple(s % 2**32 for s in (self.seed, self.epoch + 1 if training else 0, index))
+        seed = tuple(s % 2**32 for s in (self.seed, self.epoch + 1 if training else 0, sample))
         key = f"{self.names[index]}|{self.crop}|{self.crop_at}|{self.size}"
         sparse, mask = self.sampler(rgb, gt, key=key, seed=seed, lidar=lidar)
         img = rgb.astype(np.float32) / 255.0

@@ -1,0 +1,157 @@
+"""Training: one step per model, resume replays the loss curve, two-process DDP matches one process,
+the train/eval commands."""
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+h5py = pytest.importorskip("h5py")
+cv2 = pytest.importorskip("cv2")
+
+from sspn_ops.cli import main  # noqa: E402
+from sspn_ops.data import NYUv2H5, SparseSampler  # noqa: E402
+from sspn_ops.models import MODELS  # noqa: E402
+from sspn_ops.training import TrainConfig, train  # noqa: E402
+
+H, W = 64, 96        # the frames on disk; most tests train on a 32x48 crop of them
+CROP = (32, 48)
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    root = tmp_path_factory.mktemp("nyu")
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        small = rng.integers(0, 256, (H // 4, W // 4, 3), dtype=np.uint8)
+        rgb = cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST)
+        r, c = np.mgrid[0:H, 0:W]
+        depth = (2 + r / H + 0.5 * np.sin(c / 5 + i)).astype(np.float32)
+        with h5py.File(root / f"{i:05d}.h5", "w") as f:
+            f["rgb"] = rgb.transpose(2, 0, 1)
+            f["depth"] = depth
+    return root
+
+
+def dataset(root, **kw):
+    return NYUv2H5(root, crop=CROP, sampler=SparseSampler("random", 40), **kw)
+
+
+def config(out, **kw):
+    base = dict(out=str(out), batch_size=2, epochs=2, device="cpu", plot=False, progress=False, lr_decay=0.85)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_one_training_step(frames, tmp_path, name):
+    hist = train(config(tmp_path, model=name, max_steps=1), dataset(frames))
+    assert len(hist["steps"]) == 1 and np.isfinite(hist["steps"][0]["loss"])
+    assert (tmp_path / "last.pt").is_file() and (tmp_path / "train_log.csv").is_file()
+
+
+def losses(hist):
+    return [r["loss"] for r in hist["steps"]]
+
+
+def test_resume_replays_the_loss_curve(frames, tmp_path):
+    from sspn_ops.data import Augmentation
+
+    aug = dict(augment=Augmentation())
+    full = train(config(tmp_path / "full", eval_every=0), dataset(frames, **aug), dataset(frames))
+    assert len(full["steps"]) == 4
+    # Stop after the first epoch, then resume; and stop mid-epoch (step 3), then resume.
+    train(config(tmp_path / "a", epochs=1), dataset(frames, **aug))
+    resumed = train(config(tmp_path / "a", eval_every=0), dataset(frames, **aug), resume=True)
+    train(config(tmp_path / "b", max_steps=3), dataset(frames, **aug))
+    mid = train(config(tmp_path / "b", eval_every=0), dataset(frames, **aug), resume=True)
+    assert losses(resumed) == losses(full)
+    assert losses(mid) == losses(full)
+    assert [r["lr"] for r in full["steps"]] == pytest.approx([1e-3, 1e-3, 8.5e-4, 8.5e-4])
+    with open(tmp_path / "b" / "train_log.csv") as f:
+        assert [float(r["loss"]) for r in csv.DictReader(f)] == pytest.approx(losses(full), rel=1e-6)
+
+
+def test_evaluation_each_epoch_and_plot(frames, tmp_path):
+    hist = train(config(tmp_path, plot=True), dataset(frames), dataset(frames))
+    assert [e["epoch"] for e in hist["evals"]] == [1, 2]
+    assert {"rmse", "rel", "d102", "d105", "d110"} <= set(hist["evals"][0])
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    assert len((tmp_path / "eval_log.csv").read_text().splitlines()) == 3
+
+
+def test_bad_config(frames, tmp_path):
+    with pytest.raises(ValueError, match="amp 'bf16' needs a CUDA device"):
+        train(config(tmp_path, amp="bf16"), dataset(frames))
+    with pytest.raises(ValueError, match="lr_decay must be in"):
+        train(config(tmp_path, lr_decay=1.5), dataset(frames))
+    with pytest.raises(ValueError, match="fewer than one batch of 8"):
+        train(config(tmp_path, batch_size=8), dataset(frames))
+
+
+def _cli_env():
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    return env
+
+
+def _log(path):
+    with open(path) as f:
+        return [float(r["loss"]) for r in csv.DictReader(f)]
+
+
+def test_ddp_two_processes_match_one(frames, tmp_path):
+    # Four copies of one frame, keypoint sampling, no augmentation: every sample is the same, so
+    # per-process batch norm (the CPU has no SyncBatchNorm) sees the statistics of the global batch.
+    # At 64x96 (not smaller) the stride-32 batch norm has enough pixels that float32 rounding of
+    # batch 1 vs batch 2 convolutions stays at 1e-7 instead of being amplified.
+    common = ["train", "--model", "sspn", "--train", str(frames / "00000.h5"), "--repeat", "4", "--no-augment",
+              "--sampling", "keypoint", "--crop", f"{H},{W}", "--batch-size", "2", "--epochs", "2", "--device", "cpu",
+              "--no-plot", "--quiet"]
+    one = subprocess.run([sys.executable, "-m", "sspn_ops", *common, "--out", str(tmp_path / "one")],
+                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          "-m", "sspn_ops", *common, "--out", str(tmp_path / "two")],
+                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-3000:]
+    a, b = _log(tmp_path / "one" / "train_log.csv"), _log(tmp_path / "two" / "train_log.csv")
+    assert len(a) == len(b) == 4
+    assert b == pytest.approx(a, rel=1e-4)
+    wa = torch.load(tmp_path / "one" / "last.pt", weights_only=False)["model"]
+    wb = torch.load(tmp_path / "two" / "last.pt", weights_only=False)["model"]
+    # Parameters only: batch norm's running variance has the unbiased factor n/(n-1) of each
+    # process's batch, which differs between one batch of 2 and two of 1.
+    params = [k for k in wa if "running_" not in k and "num_batches" not in k]
+    diff = torch.cat([(wa[k] - wb[k]).abs().flatten() for k in params])
+    # Adam divides by sqrt(v): parameters whose gradients are ~0 turn float32 rounding of the
+    # all-reduce into steps of up to lr, so bound the mean tightly and the max by 4 steps of lr.
+    assert diff.mean().item() < 5e-5
+    assert diff.max().item() <= 4 * 1e-3 * 1.01
+
+
+def test_train_and_eval_commands(frames, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["train", "--model", "cspn", "--train", str(frames), "--val", str(frames / "00001.h5"), "--sampling", "random",
+               "--points", "30", "--crop", f"{CROP[0]},{CROP[1]}", "--epochs", "1", "--batch-size", "2", "--device", "cpu", "--out", str(out), "--quiet"])
+    assert rc == 0
+    assert "2 steps: loss" in capsys.readouterr().out
+    rc = main(["eval", "--checkpoint", str(out / "last.pt"), "--root", str(frames), "--sampling", "random", "--points", "30",
+               "--crop", f"{CROP[0]},{CROP[1]}", "--device", "cpu", "--quiet"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "RMSE m" in printed and "δ1.10 %" in printed and "cspn (random, 30)" in printed
+
+
+def test_command_errors_are_one_line(frames, tmp_path, capsys):
+    assert main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--root", str(frames)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sspn-ops eval: error: checkpoint not found") and "\n" not in err
+    assert main(["train", "--train", str(frames), "--out", str(tmp_path), "--points", "0", "--device", "cpu"]) == 2
+    assert capsys.readouterr().err.strip() == "sspn-ops train: error: --points must be >= 1, got 0"
+    assert main(["train", "--train", str(frames), "--out", str(tmp_path), "--device", "cpu", "--sampling", "lidar",
+                 "--crop", "32,48", "--batch-size", "2", "--quiet"]) == 2
+    assert "sampling 'lidar' needs" in capsys.readouterr().err
