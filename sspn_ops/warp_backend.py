@@ -133,6 +133,8 @@ def _check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
 # guarantee that this many fit on every multiprocessor, so the whole grid is resident at once,
 # which the grid barrier between steps needs.
 _FUSED_BLOCKS_PER_SM = 4
+# Whether fused launches are on unless SSPN_OPS_WARP_FUSED says otherwise.
+FUSED_DEFAULT = "0"
 _BARRIERS: dict = {}
 
 
@@ -141,7 +143,7 @@ def fused_enabled(device: torch.device, iterations: int) -> bool:
     launch's threads one after another, where a grid barrier cannot work; SSPN_OPS_WARP_FUSED=serial
     runs them there in one thread, for tests). Off with SSPN_OPS_WARP_FUSED=0, and under an MPS
     thread limit, where the grid might not be resident."""
-    mode = os.environ.get("SSPN_OPS_WARP_FUSED", "1")
+    mode = os.environ.get("SSPN_OPS_WARP_FUSED", FUSED_DEFAULT)
     if iterations < 2:
         return False
     if device.type != "cuda":
