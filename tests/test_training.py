@@ -155,3 +155,16 @@ def test_command_errors_are_one_line(frames, tmp_path, capsys):
     assert main(["train", "--train", str(frames), "--out", str(tmp_path), "--device", "cpu", "--sampling", "lidar",
                  "--crop", "32,48", "--batch-size", "2", "--quiet"]) == 2
     assert "sampling 'lidar' needs" in capsys.readouterr().err
+
+
+def test_overfits_real_nyu_frames(real_data, tmp_path):
+    """A short version of benchmarks/overfit_nyu.py (300 steps at 208x272 there): the loss must fall."""
+    files = sorted(real_data.rglob("derived_h5/*.h5"))[:2]
+    if len(files) < 2:
+        pytest.skip("needs two NYUv2 .h5 frames")
+    ds = NYUv2H5(files, crop=(416, 544), size=(32, 48), sampler=SparseSampler("keypoint", 100), repeat=3)
+    hist = train(config(tmp_path, epochs=4, lr_decay=1.0), ds)
+    loss = losses(hist)
+    print("overfit losses", [round(v, 3) for v in loss])
+    assert len(loss) == 12
+    assert np.mean(loss[-3:]) < np.mean(loss[:3]) / 2, loss

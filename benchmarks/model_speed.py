@@ -1,0 +1,161 @@
+"""Model-level speed and memory: CSPN vs NLSPN vs SSPN on one backbone, with our fused ops and
+with the plain-PyTorch reference ops; and training throughput.
+
+    python benchmarks/model_speed.py --device cuda                    # 960x640 B=1 inference + training B=6 448x608
+    python benchmarks/model_speed.py --device cpu --threads 2 --no-train --height 320 --width 480
+
+Inference: fp32, eval mode, ``torch.no_grad``, 800 random sparse samples; fps = 1 / median time
+of --repeat runs after --warmup. Peak memory: on CUDA the allocator's peak over the whole call
+(model weights included: what a process needs to run the model); on the CPU the growth of the
+peak resident set over the call (weights excluded). Training: images/s of forward, multi-scale
+L1 loss, backward and Adam step at batch --train-batch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sspn_ops.bench import machine_description  # noqa: E402
+from sspn_ops.loss import multiscale_l1_loss  # noqa: E402
+from sspn_ops.memory import peak_memory  # noqa: E402
+from sspn_ops.models import MODELS, build_model  # noqa: E402
+
+BACKENDS = {"fused": None, "reference": "reference"}
+
+
+def inputs(B, H, W, device, points=800, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(B, 3, H, W, generator=g)
+    gt = 1 + 4 * torch.rand(B, 1, H, W, generator=g)
+    mask = torch.zeros(B, 1, H, W)
+    flat = torch.randperm(H * W, generator=g)[:points]
+    mask.view(B, -1)[:, flat] = 1
+    return [t.to(device) for t in (rgb, gt * mask, mask, gt)]
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(fn, device, warmup, repeat):
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def inference(name, backend, args, device):
+    model = build_model(name, backend=BACKENDS[backend]).to(device).eval()
+    rgb, sparse, mask, _ = inputs(args.batch, args.height, args.width, device)
+
+    def run():
+        with torch.no_grad():
+            model(rgb, sparse, mask)
+
+    seconds = time_call(run, device, args.warmup, args.repeat)
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+        run()
+        sync(device)
+        mib = torch.cuda.max_memory_allocated(device) / 2**20
+    else:
+        with peak_memory(device) as peak:
+            run()
+        mib = peak.mib
+    del model
+    return {"model": name, "ops": backend, "ms": seconds * 1000, "fps": args.batch / seconds, "peak_mib": mib}
+
+
+def training(name, args, device):
+    torch.manual_seed(0)
+    model = build_model(name).to(device).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    rgb, sparse, mask, gt = inputs(args.train_batch, args.train_height, args.train_width, device)
+    amp = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(args.amp)
+    scaler = torch.amp.GradScaler("cuda", enabled=args.amp == "fp16")
+
+    def step():
+        with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+            out = model(rgb, sparse, mask)
+        loss = multiscale_l1_loss(out["scales"], gt)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
+
+    seconds = time_call(step, device, max(1, args.warmup), max(3, args.repeat // 3))
+    return {"model": name, "amp": args.amp, "images_per_s": args.train_batch / seconds, "ms_per_step": seconds * 1000}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--height", type=int, default=640)
+    p.add_argument("--width", type=int, default=960)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument("--ops", default="fused,reference", help="fused (backend=None), reference")
+    p.add_argument("--repeat", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--no-train", action="store_true", help="skip the training throughput")
+    p.add_argument("--train-batch", type=int, default=6)
+    p.add_argument("--train-height", type=int, default=448)
+    p.add_argument("--train-width", type=int, default=608)
+    p.add_argument("--amp", choices=("off", "bf16", "fp16"), default="off", help="autocast for the training throughput")
+    p.add_argument("--tf32", action="store_true", help="allow TF32 convolutions and matmuls on CUDA (default: strict fp32)")
+    p.add_argument("--json", help="also write the results here")
+    args = p.parse_args()
+    device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    models = [m for m in args.models.split(",") if m]
+    ops = [o for o in args.ops.split(",") if o]
+    title = f"{args.width}x{args.height} B={args.batch} fp32{' (TF32)' if args.tf32 else ''} on {machine_description(device)}"
+    print(title)
+    rows = []
+    print(f"{'model':6} {'ops':9} {'ms':>9} {'fps':>8} {'peak MiB':>9}")
+    for name in models:
+        for o in ops:
+            r = inference(name, o, args, device)
+            rows.append(r)
+            print(f"{r['model']:6} {r['ops']:9} {r['ms']:9.1f} {r['fps']:8.2f} {r['peak_mib'] if r['peak_mib'] is None else round(r['peak_mib']):>9}",
+                  flush=True)
+    for name in models:
+        fused = next((r for r in rows if r["model"] == name and r["ops"] == "fused"), None)
+        ref = next((r for r in rows if r["model"] == name and r["ops"] == "reference"), None)
+        if fused and ref:
+            print(f"{name}: fused ops {fused['fps'] / ref['fps']:.2f}x the fps of reference ops")
+    train_rows = []
+    if not args.no_train:
+        print(f"training throughput, B={args.train_batch} {args.train_width}x{args.train_height}, amp {args.amp}:")
+        for name in models:
+            r = training(name, args, device)
+            train_rows.append(r)
+            print(f"{name:6} {r['images_per_s']:8.2f} images/s ({r['ms_per_step']:.0f} ms/step)", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"title": title, "inference": rows, "training": train_rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
