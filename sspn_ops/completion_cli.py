@@ -61,6 +61,9 @@ def add_completion_commands(sub) -> None:
                                                 "or a name without suffix for both; a _preview.png is written beside it")
     c.add_argument("--out-scale", default="1000", help="units per metre of the 16-bit PNG output (default 1000: mm)")
     c.add_argument("--gt", help="ground-truth depth file (same formats and --depth-scale): print the metrics")
+    c.add_argument("--checkpoint", help="a checkpoint of `sspn-ops train`: complete with that trained model instead "
+                                        "of the training-free default (on --device; the other schedule options "
+                                        "are then ignored)")
     _schedule_options(c)
 
     d = sub.add_parser("demo", help="the main job: keypoints -> dense depth, CSPN schedule vs multigrid, figure",
@@ -120,7 +123,12 @@ def _complete(args: argparse.Namespace) -> int:
         if gt.shape != rgb.shape[:2]:
             raise ValueError(f"--gt is {gt.shape[1]}x{gt.shape[0]} (WxH) but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; they must match")
     start = time.perf_counter()
-    dense = comp.complete_depth(rgb, sparse, mask, **_schedule(args))
+    if args.checkpoint:
+        dense = _complete_with_model(args.checkpoint, args.device, rgb, sparse, mask)
+        method = "model"
+    else:
+        dense = comp.complete_depth(rgb, sparse, mask, **_schedule(args))
+        method = "multigrid"
     seconds = time.perf_counter() - start
     written = []
     if out.suffix.lower() in ("", ".png"):
@@ -138,9 +146,27 @@ def _complete(args: argparse.Namespace) -> int:
     for p in written:
         print(f"wrote {p}")
     if gt is not None:
-        print(format_metrics_table({"multigrid": depth_metrics(dense, gt)},
+        print(format_metrics_table({method: depth_metrics(dense, gt)},
                                    names=("rel", "rmse", "mae", "d102", "d105", "d110", "d125", "rmse_mm", "irmse")))
     return 0
+
+
+def _complete_with_model(checkpoint: str, device: str, rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Dense depth (H,W) metres from a trained model: rgb (H,W,3) uint8, sparse and mask (H,W)."""
+    import torch
+
+    from .checkpoint import model_from_checkpoint
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        raise ValueError(f"--device {device!r} is not a torch device: {exc}") from None
+    model = model_from_checkpoint(checkpoint, map_location=dev).to(dev)
+    img = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32).transpose(2, 0, 1) / 255.0)[None].to(dev)
+    sp = torch.from_numpy(np.asarray(sparse, dtype=np.float32))[None, None].to(dev)
+    m = torch.from_numpy(np.asarray(mask, dtype=np.float32))[None, None].to(dev)
+    with torch.no_grad():
+        return model(img, sp, m)["depth"][0, 0].float().cpu().numpy()
 
 
 def _demo(args: argparse.Namespace) -> int:

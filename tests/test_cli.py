@@ -166,3 +166,38 @@ def test_receptive_field_measures_both_schedules(tmp_path, capsys):
     assert 93 <= ratio < 400 and out.exists()  # 191x measured; the paper says about 93x
     assert main(["receptive-field", "--size", "100"]) == 2
     assert "--size must be a multiple of 8" in capsys.readouterr().err
+
+
+def test_complete_with_a_checkpoint_uses_the_trained_model(tmp_path, capsys):
+    import numpy as np
+    import torch
+
+    from sspn_ops.checkpoint import save_checkpoint
+    from sspn_ops.depth_io import read_rgb, read_sparse
+    from sspn_ops.models import build_model
+
+    _scene_files(tmp_path)
+    torch.manual_seed(0)
+    model = build_model("sspn", max_depth=10.0).eval()
+    save_checkpoint(tmp_path / "m.pt", {"model": model.state_dict(), "config": {"model": "sspn", "max_depth": 10.0}})
+    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
+                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "m.pt"),
+                 "--gt", str(tmp_path / "gt.png")]) == 0
+    assert "model" in capsys.readouterr().out
+    rgb = read_rgb(tmp_path / "rgb.png")
+    sparse, mask = read_sparse(tmp_path / "points.npy", rgb.shape[:2])
+    with torch.no_grad():
+        want = model(torch.from_numpy(rgb.astype(np.float32).transpose(2, 0, 1) / 255)[None],
+                     torch.from_numpy(sparse.astype(np.float32))[None, None],
+                     torch.from_numpy(mask.astype(np.float32))[None, None])["depth"][0, 0].numpy()
+    np.testing.assert_allclose(np.load(tmp_path / "d.npy"), want, rtol=1e-5, atol=1e-5)
+
+
+def test_complete_with_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path, capsys):
+    import torch
+
+    _scene_files(tmp_path)
+    torch.save({"weights": 1}, tmp_path / "bad.pt")
+    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
+                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    assert "not an sspn-ops training checkpoint" in capsys.readouterr().err
