@@ -38,7 +38,7 @@ _GRID_SYNC = r"""
         if (*failed == 0u) {
             const unsigned int g = *gen;
             __threadfence();
-            if (atomicAdd(count, 1u) == gridDim.x - 1) {
+            if (atomicAdd(count, 1u) == gridDim.x * gridDim.y * gridDim.z - 1) {
                 atomicExch(count, 0u);
                 __threadfence();
                 atomicAdd(count + 1, 1u);
