@@ -133,6 +133,33 @@ def test_ddp_two_processes_match_one(frames, tmp_path):
     assert diff.max().item() <= 4 * 1e-3 * 1.01
 
 
+def test_ddp_averages_the_gradients_of_different_frames(frames, tmp_path):
+    """The control the identical-frames test cannot give: each process gets a different frame
+    (batch 2 split 1 + 1). Without the gradient all-reduce, rank 0 would end exactly where a
+    one-process run on its frame alone ends; Adam's first step moves every parameter by about
+    lr in the sign of its gradient, so an averaged gradient leaves a difference of ~lr in a
+    large share of the parameters, far above the rounding-level difference (< 5e-5 on average)
+    of the test above."""
+    common = ["train", "--model", "sspn", "--no-augment", "--sampling", "keypoint", "--crop", f"{H},{W}",
+              "--epochs", "1", "--device", "cpu", "--no-plot", "--quiet"]
+    pair = [str(frames / "00000.h5"), str(frames / "00002.h5")]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          "-m", "sspn_ops", *common, "--train", *pair, "--batch-size", "2", "--out", str(tmp_path / "two")],
+                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-3000:]
+    wd = torch.load(tmp_path / "two" / "last.pt", weights_only=False)["model"]
+    params = [k for k in wd if "running_" not in k and "num_batches" not in k]
+    for i, frame in enumerate(pair):
+        one = subprocess.run([sys.executable, "-m", "sspn_ops", *common, "--train", frame, "--batch-size", "1",
+                              "--out", str(tmp_path / f"one{i}")], env=_cli_env(), capture_output=True, text=True,
+                             timeout=300)
+        assert one.returncode == 0, one.stderr
+        w1 = torch.load(tmp_path / f"one{i}" / "last.pt", weights_only=False)["model"]
+        diff = torch.cat([(wd[k] - w1[k]).abs().flatten() for k in params])
+        # measured: 4.9e-4 against either frame
+        assert diff.mean().item() > 2e-4, f"DDP ended where a single process on {frame} alone ends: no gradient sync"
+
+
 def test_train_and_eval_commands(frames, tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["train", "--model", "cspn", "--train", str(frames), "--val", str(frames / "00001.h5"), "--sampling", "random",
