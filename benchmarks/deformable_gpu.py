@@ -18,6 +18,7 @@ import statistics
 import torch
 
 from sspn_ops import deformable_propagate, reference
+from sspn_ops.bench import captured
 
 
 def torchvision_loop(x, aff, off, *, iterations, sparse, sparse_weight, kernel_size=3, dilation=1):
@@ -71,19 +72,6 @@ def timed(fn, repeat, warmup=3):
     return statistics.median(times), (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
-def graphed(fn):
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        fn()
-        fn()
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g, stream=s):
-            fn()
-    torch.cuda.current_stream().wait_stream(s)
-    return g.replay
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=30)
@@ -116,7 +104,7 @@ def main():
                     y = f(x, aff, off, **kw)
                     torch.autograd.grad(y.sum(), (aff, off))
 
-            run = graphed(once) if name.endswith("+graph") else once
+            run = captured(once, torch.device("cuda")) if name.endswith("+graph") else once
             ms, mib = timed(run, args.repeat)
             rows.append((mode, name, ms, mib))
     base = {(m, n): ms for m, n, ms, _ in rows}

@@ -81,7 +81,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _captured(once: Callable[[], None], device: torch.device) -> Callable[[], None]:
+def captured(once: Callable[[], None], device: torch.device) -> Callable[[], None]:
     """`once` captured into a CUDA graph (after two warm-up runs on a side stream); replays it."""
     stream = torch.cuda.Stream(device)
     stream.wait_stream(torch.cuda.current_stream(device))
@@ -116,7 +116,7 @@ def make_step(workload: Workload, impl: str, mode: str, inputs: dict, device: to
         return once
     if device.type != "cuda":
         raise ValueError(f"{impl!r} needs a CUDA device, got {device}")
-    return _captured(once, device)
+    return captured(once, device)
 
 
 def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
