@@ -141,8 +141,9 @@ _BARRIERS: dict = {}
 def fused_enabled(device: torch.device, iterations: int) -> bool:
     """Whether a call runs all its steps in one launch (CUDA only; Warp's CPU device runs a
     launch's threads one after another, where a grid barrier cannot work; SSPN_OPS_WARP_FUSED=serial
-    runs them there in one thread, for tests). Off with SSPN_OPS_WARP_FUSED=0, and under an MPS
-    thread limit, where the grid might not be resident."""
+    runs them there in one thread, for tests). On CUDA with SSPN_OPS_WARP_FUSED=1 (FUSED_DEFAULT
+    is "0" until the fused kernels have been timed on a GPU: benchmarks/NOTES.md, v5), never
+    under an MPS thread limit, where the grid might not be resident at once."""
     mode = os.environ.get("SSPN_OPS_WARP_FUSED", FUSED_DEFAULT)
     if iterations < 2:
         return False
