@@ -211,14 +211,16 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             do_blend = 0
             if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
                 do_blend = 1
+            # One call site (the destination chosen before it): two inlined copies of the
+            # step spilled registers (ptxas -v).
+            dst = work
+            if t + 1 == T:
+                dst = out
+                ds = 0
             i = tid
             while i < total:
-                if t + 1 == T:
-                    forward_pixel(work, ss, x0, aff, conf, sparse, sw, out, 0, B, C, H, W, K, d, do_blend,
-                                  derived, current, has_conf, i)
-                else:
-                    forward_pixel(work, ss, x0, aff, conf, sparse, sw, work, ds, B, C, H, W, K, d, do_blend,
-                                  derived, current, has_conf, i)
+                forward_pixel(work, ss, x0, aff, conf, sparse, sw, dst, ds, B, C, H, W, K, d, do_blend, derived,
+                              current, has_conf, i)
                 i += NT
 
     @KERNEL
@@ -322,14 +324,15 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             do_blend = 0
             if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
                 do_blend = 1
+            dst = hist
+            dslot = t - 1
+            if t == 0:
+                dst = grad_x
+                dslot = 0
             i = tid
             while i < total:
-                if t == 0:
-                    backward_pixel(hist, t, wcp, aff, conf, sw, grad_x, 0, B, C, H, W, K, d, do_blend, derived,
-                                   current, has_conf, i)
-                else:
-                    backward_pixel(hist, t, wcp, aff, conf, sw, hist, t - 1, B, C, H, W, K, d, do_blend, derived,
-                                   current, has_conf, i)
+                backward_pixel(hist, t, wcp, aff, conf, sw, dst, dslot, B, C, H, W, K, d, do_blend, derived, current,
+                               has_conf, i)
                 i += NT
 
     @HEAVY_KERNEL
