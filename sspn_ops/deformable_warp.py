@@ -94,16 +94,16 @@ def _csr(L: _Launcher, offset: Tensor, B: int, H: int, W: int, dilation: int):
     kk = offset.shape[1] // 2
     dev = offset.device
     counts = torch.zeros(P, dtype=torch.int32, device=dev)
-    a_off = L.arr(offset)
-    L.launch("count_targets", P, a_off, L.arr(counts), B, H, W, dilation)
     rowptr = torch.zeros(P + 1, dtype=torch.int32, device=dev)
-    torch.cumsum(counts, 0, dtype=torch.int32, out=rowptr[1:])
     # Sized for every corner inside the image: the real count is on the device, and reading it
     # would synchronise.
     ent = torch.empty(P * kk * 4, dtype=torch.int32, device=dev)
     cursor = torch.zeros(P, dtype=torch.int32, device=dev)
-    L.launch("fill_entries", P, a_off, L.arr(rowptr), L.arr(cursor), L.arr(ent), B, H, W, dilation)
-    L.launch("sort_rows", P, L.arr(rowptr), L.arr(ent))
+    a_off, a_counts, a_rowptr, a_cursor, a_ent = (L.arr(t) for t in (offset, counts, rowptr, cursor, ent))
+    L.launch("list_targets", P, a_off, a_counts, a_rowptr, a_cursor, a_ent, B, H, W, dilation, 0)
+    torch.cumsum(counts, 0, dtype=torch.int32, out=rowptr[1:])
+    L.launch("list_targets", P, a_off, a_counts, a_rowptr, a_cursor, a_ent, B, H, W, dilation, 1)
+    L.launch("sort_rows", P, a_rowptr, a_ent)
     return rowptr, ent
 
 

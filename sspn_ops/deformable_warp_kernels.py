@@ -128,28 +128,12 @@ def kernels(dtype, k: int) -> dict:
             go[(b * 2 * kk + 2 * pos + 1) * P + pix] += g_x
 
     @KERNEL
-    def count_targets(off: wp.array(dtype=dtype), counts: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int):
-        # counts[b*P + j] = number of (pixel, pos, corner) samples that read pixel j (inside).
-        tid = wp.tid()
-        P = H * W
-        b = tid // P
-        pix = tid - b * P
-        r = pix // W
-        col = pix - r * W
-        for pos in range(kk):
-            s = sample(off, b, pix, r, col, pos, P, d)
-            y0 = int(wp.floor(s[0]))
-            x0 = int(wp.floor(s[1]))
-            for c in range(4):
-                yy = y0 + c // 2
-                xx = x0 + c % 2
-                if corner_ok(yy, xx, H, W) != 0:
-                    wp.atomic_add(counts, b * P + yy * W + xx, 1)
-
-    @KERNEL
-    def fill_entries(off: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), cursor: wp.array(dtype=wp.int32),
-                     ent: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int):
-        # Integer atomics only hand out slots; sort_rows then fixes the order within each row.
+    def list_targets(off: wp.array(dtype=dtype), counts: wp.array(dtype=wp.int32), rowptr: wp.array(dtype=wp.int32),
+                     cursor: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int,
+                     fill: int):
+        # Pass 1 (fill=0): counts[b*P + j] = how many (pixel, pos, corner) samples read pixel j.
+        # Pass 2 (fill=1): each sample's code into a slot of row j; integer atomics only hand out
+        # the slots, and sort_rows then fixes the order within each row.
         tid = wp.tid()
         P = H * W
         b = tid // P
@@ -165,8 +149,10 @@ def kernels(dtype, k: int) -> dict:
                 xx = x0 + c % 2
                 if corner_ok(yy, xx, H, W) != 0:
                     row = b * P + yy * W + xx
-                    slot = rowptr[row] + wp.atomic_add(cursor, row, 1)
-                    ent[slot] = ((b * P + pix) * kk + pos) * 4 + c
+                    if fill == 0:
+                        wp.atomic_add(counts, row, 1)
+                    else:
+                        ent[rowptr[row] + wp.atomic_add(cursor, row, 1)] = ((b * P + pix) * kk + pos) * 4 + c
 
     @KERNEL
     def sort_rows(rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32)):
@@ -230,5 +216,5 @@ def kernels(dtype, k: int) -> dict:
                 total += aff[(b * kk + pos) * P + src] * wy * wx * h[(b * C + ch) * P + src]
             gS[(b * C + ch) * P + j] = total
 
-    return {"step": step, "param_grad": param_grad, "count_targets": count_targets, "fill_entries": fill_entries,
-            "sort_rows": sort_rows, "gather_grad": gather_grad}
+    return {"step": step, "param_grad": param_grad, "list_targets": list_targets, "sort_rows": sort_rows,
+            "gather_grad": gather_grad}
