@@ -2,7 +2,7 @@
 # One call on the GPU machine (see README, "GPU"): builds the extension in place, then runs the
 # stages named as arguments, logs under $OUT. Stages: tests, profile, bench-sspn, bench-train,
 # bench-cspn, deformable, completion, models. The GPU machine has torch, torchvision and Triton
-# but not OpenCV, h5py or tqdm: the completion stage needs an opencv-python-headless wheel
+# but not OpenCV or h5py: the completion stage needs an opencv-python-headless wheel
 # carried over and installed into the same --target as Warp (README, "GPU").
 set -uo pipefail
 OUT="${OUT:-/tmp/out}"
