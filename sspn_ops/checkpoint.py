@@ -7,6 +7,7 @@ training configuration (so ``eval`` can rebuild the model) and the logged histor
 from __future__ import annotations
 
 import os
+import pickle
 import random
 from pathlib import Path
 from typing import Any, Union
@@ -48,7 +49,12 @@ def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cp
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {str(path)!r}")
     # Our checkpoints carry numpy RNG state and plain config dicts, not only tensors.
-    state = torch.load(path, map_location=map_location, weights_only=False)
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError, AttributeError, ImportError) as exc:
+        # not a torch file, truncated, or pickled classes that do not exist here
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"{str(path)!r} is not an sspn-ops training checkpoint (torch.load failed: {first})") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise ValueError(f"{str(path)!r} is not an sspn-ops training checkpoint (expected keys 'model' and 'config')")
     return state
@@ -58,6 +64,9 @@ def model_from_checkpoint(path: PathLike, *, backend: Any = None, map_location: 
     """Rebuilds the trained model of a checkpoint, in eval mode."""
     state = load_checkpoint(path, map_location)
     cfg = state["config"]
+    if not isinstance(cfg, dict) or not {"model", "max_depth"} <= set(cfg):
+        raise ValueError(f"{str(path)!r} is not an sspn-ops training checkpoint (its 'config' lacks 'model' and "
+                         f"'max_depth', got {sorted(cfg) if isinstance(cfg, dict) else type(cfg).__name__})")
     model = build_model(cfg["model"], max_depth=cfg["max_depth"], backend=backend)
     model.load_state_dict(state["model"])
     return model.eval()

@@ -201,3 +201,18 @@ def test_complete_with_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path, cap
     assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
                  "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "bad.pt")]) == 2
     assert "not an sspn-ops training checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("write", [
+    lambda p: p.write_text("hello, not a checkpoint\n"),                       # torch.load: UnpicklingError
+    lambda p: p.write_bytes(bytes(range(256)) * 4),                             # torch.load: UnpicklingError
+    lambda p: __import__("torch").save({"model": {}, "config": {"model": "sspn"}}, p),  # config without max_depth
+])
+def test_complete_with_an_unreadable_checkpoint_is_one_line(tmp_path, capsys, write):
+    _scene_files(tmp_path, n=40)
+    write(tmp_path / "bad.pt")
+    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
+                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sspn-ops complete: error: ") and "bad.pt" in err and "not an sspn-ops training checkpoint" in err
+    assert len(err.strip().splitlines()) == 1
