@@ -15,7 +15,8 @@ PAPER_METRICS = ("rmse", "rel", "d102", "d105", "d110")
 @torch.no_grad()
 def evaluate(model: nn.Module, batches: Iterable[dict], device: torch.device, *,
              progress: Optional[object] = None) -> dict[str, float]:
-    """Mean over images of every :func:`sspn_ops.depth_metrics` metric (ground truth > 0 only).
+    """Mean over images of every :func:`sspn_ops.depth_metrics` metric (ground truth > 0 only;
+    an image with no valid ground-truth pixel is left out, NaN when every image is).
 
     ``batches`` yields dicts with rgb, sparse, mask, gt as the datasets of :mod:`sspn_ops.data`
     give them. The model is put in eval mode and back.
@@ -23,7 +24,8 @@ def evaluate(model: nn.Module, batches: Iterable[dict], device: torch.device, *,
     was_training = model.training
     model.eval()
     sums: dict[str, float] = {}
-    count = 0
+    counts: dict[str, int] = {}
+    frames = 0
     try:
         for batch in batches:
             rgb, sparse, mask, gt = (batch[k].to(device) for k in ("rgb", "sparse", "mask", "gt"))
@@ -31,15 +33,19 @@ def evaluate(model: nn.Module, batches: Iterable[dict], device: torch.device, *,
             per_image = depth_metrics(pred, gt, reduce=False)
             n = int(rgb.shape[0])
             for k, v in per_image.items():
-                sums[k] = sums.get(k, 0.0) + float(torch.nan_to_num(v, nan=0.0).sum())
-            count += n
+                # An image without valid ground truth gives NaN: it is left out of the mean
+                # (counting it as 0 would pull every error towards 0).
+                ok = ~torch.isnan(v)
+                sums[k] = sums.get(k, 0.0) + float(v[ok].sum())
+                counts[k] = counts.get(k, 0) + int(ok.sum())
+            frames += n
             if progress is not None:
                 progress.update(n)
     finally:
         model.train(was_training)
-    if count == 0:
+    if frames == 0:
         raise ValueError("the evaluation set is empty")
-    return {k: v / count for k, v in sums.items()}
+    return {k: (v / counts[k] if counts[k] else float("nan")) for k, v in sums.items()}
 
 
 def paper_table(results: dict[str, dict[str, float]]) -> str:
