@@ -52,9 +52,9 @@ def to_gray_uint8(rgb: ArrayLike) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def _check_max_points(max_points: object) -> int:
+def _check_max_points(max_points: object, name: str = "max_points") -> int:
     if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:
-        raise ValueError(f"max_points must be an integer >= 1, got {max_points!r}")
+        raise ValueError(f"{name} must be an integer >= 1, got {max_points!r}")
     return int(max_points)
 
 
@@ -121,7 +121,7 @@ def uniform_points(shape: tuple[int, int], count: int, *, seed: int = 0,
     """
     if len(shape) != 2 or any(not isinstance(s, (int, np.integer)) or s < 1 for s in shape):
         raise ValueError(f"shape must be (H, W) with positive integers, got {shape!r}")
-    count = _check_max_points(count)
+    count = _check_max_points(count, "count")
     H, W = int(shape[0]), int(shape[1])
     allowed = np.arange(H * W) if mask is None else np.flatnonzero(_check_mask(mask, (H, W)))
     rng = np.random.default_rng(seed)

@@ -81,8 +81,10 @@ class TrainConfig:
             raise ValueError(f"log must be one of {', '.join(LOGGERS)}, got {self.log!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.checkpoint_every < 0 or self.workers < 0 or self.eval_every < 0:
-            raise ValueError("checkpoint_every, workers and eval_every must be >= 0")
+        for name in ("checkpoint_every", "workers", "eval_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
 
 
 class _Skip(Sampler):

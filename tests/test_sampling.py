@@ -69,6 +69,7 @@ def test_sparse_from_depth_skips_invalid_depth():
     (lambda: sift_keypoints([[0]]), "numpy array or torch tensor"),
     (lambda: fast_keypoints(np.zeros((8, 8), np.uint8), threshold=300), "threshold"),
     (lambda: uniform_points((0, 5), 3), "shape must be"),
+    (lambda: uniform_points((4, 5), 0), "count must be an integer >= 1, got 0"),
     (lambda: sparse_from_depth(np.ones((4, 4)), np.array([[4, 0]])), "inside the 4x4 image"),
     (lambda: sparse_from_depth(np.ones((4, 4)), np.array([1, 2])), r"\(N,2\)"),
     (lambda: sift_keypoints(np.zeros((8, 8, 3), np.uint8), mask=np.ones((4, 4))), "mask must have the image's shape"),

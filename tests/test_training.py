@@ -91,6 +91,9 @@ def test_bad_config(frames, tmp_path):
         train(config(tmp_path, lr_decay=1.5), dataset(frames))
     with pytest.raises(ValueError, match="fewer than one batch of 8"):
         train(config(tmp_path, batch_size=8), dataset(frames))
+    for name in ("checkpoint_every", "workers", "eval_every"):
+        with pytest.raises(ValueError, match=f"^{name} must be an integer >= 0, got -1$"):
+            train(config(tmp_path, **{name: -1}), dataset(frames))
 
 
 def _cli_env():
