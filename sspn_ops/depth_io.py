@@ -104,7 +104,9 @@ def read_depth(path: PathLike, scale: Union[str, float, None] = None) -> np.ndar
             raise ValueError(f"depth file {str(p)!r} holds dtype {arr.dtype}, expected float metres")
         return _clean(arr)
     cv2 = _cv2()
-    img = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH)
+    # UNCHANGED, not ANYDEPTH: ANYDEPTH alone converts a colour image to grey, which would read
+    # a colour-mapped preview (or an RGB frame given by mistake) as depth without a word.
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"depth file {str(p)!r} could not be read (expected a 16-bit PNG/PGM or a .npy of metres)")
     if img.ndim != 2:

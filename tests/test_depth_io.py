@@ -58,6 +58,10 @@ def test_sparse_as_image_and_as_points(tmp_path):
     (lambda p: np.save(p / "s.npy", np.ones((3, 4))), lambda p: read_sparse(p / "s.npy", (5, 4)), ValueError, "is 4x3 .* image is 4x5"),
     (lambda p: np.save(p / "q.npy", np.array([[9.0, 0, 1]])), lambda p: read_sparse(p / "q.npy", (4, 5)), ValueError, "outside the 5x4 image"),
     (lambda p: (p / "q.txt").write_text("1 2\n3 4\n"), lambda p: read_sparse(p / "q.txt", (4, 5)), ValueError, r"shape \(N,3\)"),
+    (lambda p: cv2.imwrite(str(p / "c.png"), np.full((4, 5, 3), 200, np.uint8)), lambda p: read_depth(p / "c.png"),
+     ValueError, "has 3 channels, expected a single-channel depth image"),
+    (lambda p: cv2.imwrite(str(p / "c16.png"), np.full((4, 5, 3), 2000, np.uint16)), lambda p: read_sparse(p / "c16.png", (4, 5)),
+     ValueError, "has 3 channels"),
     (None, lambda p: parse_depth_scale("feet"), ValueError, "depth scale must be"),
     (None, lambda p: parse_depth_scale(-1), ValueError, "depth scale must be"),
 ])
