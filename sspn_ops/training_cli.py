@@ -33,8 +33,9 @@ def _data_options(p: argparse.ArgumentParser, *, training: bool) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", choices=tuple(DATASETS), default="nyu",
                    help="nyu: sparse-to-dense .h5 files; kitti: depth-completion folders; folder: root/rgb + root/depth")
-    g.add_argument("--sampling", choices=SAMPLINGS, default="keypoint",
-                   help="sparse depth: keypoint (SIFT, default), random, lidar (KITTI's velodyne_raw)")
+    g.add_argument("--sampling", choices=SAMPLINGS, default=None,
+                   help="sparse depth: keypoint (SIFT; the default for nyu and folder), random, lidar (KITTI's "
+                        "velodyne_raw; the default for kitti)")
     g.add_argument("--points", type=int, default=800, help="at most this many samples (default 800)")
     g.add_argument("--crop", type=_size, default=None, help="H,W crop (default: NYU 448,608 centre; KITTI 240,1216 bottom; folder none)")
     g.add_argument("--size", type=_size, default=None, help="H,W to resize to after cropping (default: keep)")
@@ -109,6 +110,8 @@ def _dataset(args: argparse.Namespace, roots: list[str], *, training: bool):
 
 
 def run_training_command(args: argparse.Namespace) -> int:
+    if args.sampling is None:  # KITTI's input is its LiDAR; elsewhere the paper's keypoints
+        args.sampling = "lidar" if args.data == "kitti" else "keypoint"
     try:
         return _train(args) if args.command == "train" else _eval(args)
     except (ValueError, TypeError, FileNotFoundError, ImportError, RuntimeError, KeyError) as exc:
