@@ -124,7 +124,7 @@ def _complete(args: argparse.Namespace) -> int:
             raise ValueError(f"--gt is {gt.shape[1]}x{gt.shape[0]} (WxH) but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; they must match")
     start = time.perf_counter()
     if args.checkpoint:
-        dense = _complete_with_model(args.checkpoint, args.device, rgb, sparse, mask)
+        dense = _complete_with_model(args.checkpoint, args.device, args.backend, rgb, sparse, mask)
         method = "model"
     else:
         dense = comp.complete_depth(rgb, sparse, mask, **_schedule(args))
@@ -139,7 +139,8 @@ def _complete(args: argparse.Namespace) -> int:
     import cv2
 
     preview = out.with_name(out.stem + "_preview.png")
-    cv2.imwrite(str(preview), depth_preview(dense))
+    if not cv2.imwrite(str(preview), depth_preview(dense)):
+        raise RuntimeError(f"could not write the preview {str(preview)!r}")
     written.append(preview)
     print(f"completed {rgb.shape[1]}x{rgb.shape[0]} from {int(mask.sum())} samples in {seconds * 1000:.0f} ms; "
           f"depth {float(dense.min()):.2f}..{float(dense.max()):.2f} m")
@@ -151,7 +152,8 @@ def _complete(args: argparse.Namespace) -> int:
     return 0
 
 
-def _complete_with_model(checkpoint: str, device: str, rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _complete_with_model(checkpoint: str, device: str, backend: Optional[str], rgb: np.ndarray, sparse: np.ndarray,
+                         mask: np.ndarray) -> np.ndarray:
     """Dense depth (H,W) metres from a trained model: rgb (H,W,3) uint8, sparse and mask (H,W)."""
     import torch
 
@@ -161,7 +163,7 @@ def _complete_with_model(checkpoint: str, device: str, rgb: np.ndarray, sparse: 
         dev = torch.device(device)
     except RuntimeError as exc:
         raise ValueError(f"--device {device!r} is not a torch device: {exc}") from None
-    model = model_from_checkpoint(checkpoint, map_location=dev).to(dev)
+    model = model_from_checkpoint(checkpoint, backend=backend, map_location=dev).to(dev)
     img = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32).transpose(2, 0, 1) / 255.0)[None].to(dev)
     sp = torch.from_numpy(np.asarray(sparse, dtype=np.float32))[None, None].to(dev)
     m = torch.from_numpy(np.asarray(mask, dtype=np.float32))[None, None].to(dev)
