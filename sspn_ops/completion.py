@@ -204,7 +204,7 @@ def complete_depth_detailed(
     mass = out[0, 1]
     reached = mass > 1e-6
     depth = out[0, 0] / torch.where(reached, mass, torch.ones_like(mass))
-    fill = sp[m > 0].median()
+    fill = sp[m > 0].quantile(0.5)  # the median (torch.median would take the lower middle value)
     depth = torch.where(reached, depth, fill)
     if not isinstance(sparse, Tensor):
         return Completion(depth.cpu().numpy(), reached.cpu().numpy(), sizes)
