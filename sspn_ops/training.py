@@ -161,6 +161,13 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
         state = load_checkpoint(out / LAST, map_location=ctx.device)
         if state["config"]["model"] != cfg.model:
             raise ValueError(f"--resume: {out / LAST} holds a {state['config']['model']!r} model, not {cfg.model!r}")
+        # The position within an epoch is a step count: it means the same only for the same
+        # batches per epoch (batch size, number of processes, training-set size).
+        saved = state.get("steps_per_epoch", steps_per_epoch)
+        if saved != steps_per_epoch or state["config"]["batch_size"] != cfg.batch_size:
+            raise ValueError(f"--resume: {out / LAST} was trained with batch_size {state['config']['batch_size']} and "
+                             f"{saved} steps per epoch; this run has batch_size {cfg.batch_size} and {steps_per_epoch} "
+                             "(same batch size, processes and training set needed to resume)")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -220,7 +227,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
             bar.set_postfix(loss=f"{running:.4f}", epoch=f"{epoch + 1}/{cfg.epochs}")
             bar.update(1)
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step % steps_per_epoch:
-                _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history)
+                _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch)
         if step - epoch * steps_per_epoch < steps_per_epoch:
             break  # max_steps reached mid-epoch
         epoch += 1
@@ -232,10 +239,10 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
                 _log_eval(logs, history["evals"][-1])
                 bar.write(f"epoch {epoch}: RMSE {metrics['rmse']:.3f} m, REL {metrics['rel']:.3f}, "
                           f"δ1.05 {metrics['d105']:.1f} %")
-        _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history)
+        _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch)
     bar.close()
     if step % steps_per_epoch:  # stopped mid-epoch by max_steps: keep the state for a resume
-        _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history)
+        _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch)
     if ctx.main:
         if cfg.log == "tensorboard":
             logs.close()
@@ -271,10 +278,10 @@ def _evaluate(model, val_set, ctx, cfg) -> Optional[dict]:
     return metrics
 
 
-def _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history) -> None:
+def _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch) -> None:
     if ctx.main:
         save_checkpoint(out / LAST, {
             "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "rng": rng_states(),
-            "config": asdict(cfg), "history": history})
+            "config": asdict(cfg), "history": history, "steps_per_epoch": steps_per_epoch})
     distributed.barrier(ctx)

@@ -76,6 +76,12 @@ def test_resume_replays_the_loss_curve(frames, tmp_path):
         assert [float(r["loss"]) for r in csv.DictReader(f)] == pytest.approx(losses(full), rel=1e-6)
 
 
+def test_resume_refuses_a_different_batch_layout(frames, tmp_path):
+    train(config(tmp_path / "c", max_steps=1), dataset(frames))
+    with pytest.raises(ValueError, match=r"trained with batch_size 2 and 2 steps per epoch; this run has batch_size 1 and 4"):
+        train(config(tmp_path / "c", batch_size=1), dataset(frames), resume=True)
+
+
 def test_evaluation_each_epoch_and_plot(frames, tmp_path):
     hist = train(config(tmp_path, plot=True), dataset(frames), dataset(frames))
     assert [e["epoch"] for e in hist["evals"]] == [1, 2]
