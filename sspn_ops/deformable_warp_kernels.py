@@ -16,6 +16,8 @@ import functools
 
 import warp as wp
 
+from .warp_kernels import pixel_of
+
 BLOCK = 256
 _OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
 KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **_OPTIONS)
@@ -47,10 +49,7 @@ def kernels(dtype, k: int) -> dict:
         # y(p) = sum_pos a_pos(p) * bilinear(S, p + p_pos + offset_pos(p)), corners outside 0.
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        pix = tid - b * P
-        r = pix // W
-        col = pix - r * W
+        b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
         one = dtype(1.0)
         for ch in range(C):
@@ -84,10 +83,7 @@ def kernels(dtype, k: int) -> dict:
         # element has one owner thread, so the sums are deterministic.
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        pix = tid - b * P
-        r = pix // W
-        col = pix - r * W
+        b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
         one = dtype(1.0)
         for pos in range(kk):
@@ -136,10 +132,7 @@ def kernels(dtype, k: int) -> dict:
         # the slots, and sort_rows then fixes the order within each row.
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        pix = tid - b * P
-        r = pix // W
-        col = pix - r * W
+        b, pix, r, col = pixel_of(tid, H, W)
         for pos in range(kk):
             s = sample(off, b, pix, r, col, pos, P, d)
             y0 = int(wp.floor(s[0]))

@@ -63,6 +63,16 @@ def grid_sync(bar: wp.array(dtype=wp.int32)):
 
 
 @wp.func
+def pixel_of(tid: int, H: int, W: int):
+    """Batch index, index within the plane, row and column of flat pixel `tid` of a (B,H,W) grid."""
+    P = H * W
+    b = tid // P
+    rem = tid - b * P
+    r = rem // W
+    return b, rem, r, rem - r * W
+
+
+@wp.func
 def window_pos(n: int, kk: int) -> int:
     """Window position of neighbour n (row-major, centre skipped)."""
     p = n
@@ -139,10 +149,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # Branch-free: every load uses an in-image (clamped) index and is issued whatever the
         # flags, so that the two dozen loads of a pixel are in flight together; masks select.
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         s_base = (s_slot * B + b) * C * P
         o_base = (o_slot * B + b) * C * P
         a_base = b * K * P + rem
@@ -228,10 +235,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                       H: int, W: int, K: int, d: int, derived: int, has_conf: int):
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         a_base = b * K * P + rem
         if derived == 0:
             wc_out[tid] = aff[a_base + centre * P]
@@ -257,10 +261,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends.
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         g_base = (gin_slot * B + b) * C * P
         a_base = b * K * P
         sw_base = b * P * do_blend  # no blend: sparse_weight may be a dummy
@@ -350,10 +351,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1}; states slot t S_t.
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
         one = dtype(1.0)
         a_base = b * K * P + rem
@@ -435,10 +433,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # (the unscaled grad_affinity accumulate wrote).
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         total = dtype(0.0)
         for n in range(NB):
             p = window_pos(n, kk)
@@ -464,10 +459,7 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # grad_affinity_n(i) = E_n(i) * q(i + off_n), in place (0 outside with zero padding).
         tid = wp.tid()
         P = H * W
-        b = tid // P
-        rem = tid - b * P
-        r = rem // W
-        col = rem - r * W
+        b, rem, r, col = pixel_of(tid, H, W)
         for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - half) * d
