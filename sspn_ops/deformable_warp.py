@@ -14,30 +14,7 @@ import torch
 from torch import Tensor
 
 from .custom_op import empty_like_or_none, or_empty, register_deformable_ops
-from .warp_backend import IMPORT_ERROR, _warp
-
-
-class _Launcher:
-    def __init__(self, like: Tensor, k: int):
-        wp = _warp()
-        from .deformable_warp_kernels import BLOCK, kernels
-
-        self.wp = wp
-        self.dtype = {torch.float32: wp.float32, torch.float64: wp.float64}[like.dtype]
-        self.device = wp.device_from_torch(like.device)
-        self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
-        self.k = kernels(self.dtype, k)
-        self.block = BLOCK
-
-    def arr(self, t: Tensor):
-        dtype = self.wp.int32 if t.dtype == torch.int32 else self.dtype
-        return self.wp.from_torch(t.reshape(-1), dtype=dtype, requires_grad=False, return_ctype=True)
-
-    def launch(self, name: str, dims: int, *args) -> None:
-        if dims == 0:
-            return
-        self.wp.launch(self.k[name], dim=dims, inputs=list(args), device=self.device, stream=self.stream,
-                       block_dim=self.block)
+from .warp_backend import IMPORT_ERROR, _Launcher
 
 
 def _check_int32(x: Tensor, k: int, iterations: int) -> None:
@@ -63,7 +40,7 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
     if T == 0 or x.numel() == 0:
         return x.clone(), states
     _check_int32(x, kernel_size, T)
-    L = _Launcher(x, kernel_size)
+    L = _Launcher(x, (kernel_size,), "deformable_warp_kernels")
     before = sparse is not None and inject == "before"
     after = sparse is not None and inject == "after"
     a_aff, a_off = L.arr(affinity), L.arr(offset)
@@ -119,7 +96,7 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
     if T == 0 or x.numel() == 0:
         return grad_out.clone(), ga, go, or_empty(gs, x), or_empty(gsw, x)
     _check_int32(x, kernel_size, T)
-    L = _Launcher(x, kernel_size)
+    L = _Launcher(x, (kernel_size,), "deformable_warp_kernels")
     before = sparse is not None and inject == "before"
     after = sparse is not None and inject == "after"
     n = x.numel()

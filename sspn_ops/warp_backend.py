@@ -11,6 +11,7 @@ kernel configuration) took, kernel build or cache load included.
 """
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import os
 import threading
@@ -47,7 +48,9 @@ def _warp():
 class _Launcher:
     """Launches kernels of one dtype on one device, on torch's current stream."""
 
-    def __init__(self, like: Tensor, config: tuple):
+    def __init__(self, like: Tensor, config: tuple, kernel_module: str = "warp_kernels"):
+        """`kernel_module` (warp_kernels, deformable_warp_kernels) has BLOCK and kernels(dtype,
+        *config); it is imported here, on first use, because importing it imports Warp."""
         wp = _warp()
         self.wp = wp
         self.dtype = {torch.float32: wp.float32, torch.float64: wp.float64}[like.dtype]
@@ -55,23 +58,23 @@ class _Launcher:
         self.stream = wp.stream_from_torch(torch.cuda.current_stream(like.device)) if like.is_cuda else None
         key = (str(like.dtype), str(like.device), config)
         t0 = time.perf_counter()
-        from .warp_kernels import BLOCK, kernels
-
-        self.block = BLOCK
-        self.k = kernels(self.dtype, *config)
+        module = importlib.import_module(f".{kernel_module}", __package__)
+        self.block = module.BLOCK
+        self.k = module.kernels(self.dtype, *config)
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
         self.dummy = _dummy(like)
 
     def arr(self, t: Optional[Tensor]):
-        """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets)."""
+        """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets);
+        int32 tensors become int32 arrays, the others the launcher's float type."""
         flat = (self.dummy if t is None else t).view(-1)
-        return self.wp.from_torch(flat, dtype=self.dtype, requires_grad=False, return_ctype=True)
-
-    def int_arr(self, t: Tensor):
-        return self.wp.from_torch(t, dtype=self.wp.int32, requires_grad=False, return_ctype=True)
+        dtype = self.wp.int32 if flat.dtype == torch.int32 else self.dtype
+        return self.wp.from_torch(flat, dtype=dtype, requires_grad=False, return_ctype=True)
 
     def launch(self, name: str, dims, *args) -> None:
+        if dims == 0:
+            return
         self.recorded(name, dims, args).launch(self.stream)
 
     def recorded(self, name: str, dims, args):
@@ -221,7 +224,7 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
         work[0].copy_(x)
     if fused:
         NT = _fused_threads(x.device, dims, L.block)
-        L.launch("forward_fused", NT, S[0], a_x, a_aff, a_q, a_s, a_sw, a_out, L.int_arr(_barrier(x.device)), B, C, H,
+        L.launch("forward_fused", NT, S[0], a_x, a_aff, a_q, a_s, a_sw, a_out, L.arr(_barrier(x.device)), B, C, H,
                  W, K, dilation, T, int(save_states), int(has_sparse), int(inject == "after"), *flags, NT)
         L.done()
         return out, states
@@ -278,7 +281,7 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
     if fused_enabled(x.device, T):
         NT = _fused_threads(x.device, dims, L.block)
-        L.launch("backward_fused", NT, hist4, a_wcp, a_aff, a_q, a_sw, a_gx, L.int_arr(_barrier(x.device)), B, C, H, W, K,
+        L.launch("backward_fused", NT, hist4, a_wcp, a_aff, a_q, a_sw, a_gx, L.arr(_barrier(x.device)), B, C, H, W, K,
                  dilation, T, has_sparse, int(inject == "after"), *flags, NT)
     else:
         step = None
