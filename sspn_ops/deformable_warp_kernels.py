@@ -30,12 +30,21 @@ def kernels(dtype, k: int) -> dict:
     half = k // 2
 
     @wp.func
-    def sample(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, P: int, d: int):
-        """Sample position of window position `pos` of pixel (r, col): (y, x)."""
+    def sample_cell(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, P: int, d: int):
+        """The bilinear cell of window position `pos` of pixel (r, col), sampled at
+        p + p_pos + offset: its top-left corner (y0, x0) and the fractions (ly, lx)."""
         o = (b * 2 * kk + 2 * pos) * P + pix
         py = dtype(r + (pos // k - half) * d) + off[o]
         px = dtype(col + (pos % k - half) * d) + off[o + P]
-        return wp.vector(py, px)
+        fy = wp.floor(py)
+        fx = wp.floor(px)
+        return int(fy), int(fx), py - fy, px - fx
+
+    @wp.func
+    def corner_weights(c: int, ly: dtype, lx: dtype):
+        """Row and column weights (wy, wx) of corner c of a cell: 00, 01, 10, 11."""
+        one = dtype(1.0)
+        return wp.where(c // 2 == 0, one - ly, ly), wp.where(c % 2 == 0, one - lx, lx)
 
     @wp.func
     def corner_ok(yy: int, xx: int, H: int, W: int) -> int:
@@ -51,24 +60,16 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
-        one = dtype(1.0)
         for ch in range(C):
             plane = s_base + (b * C + ch) * P
             acc = zero
             for pos in range(kk):
-                s = sample(off, b, pix, r, col, pos, P, d)
-                fy = wp.floor(s[0])
-                fx = wp.floor(s[1])
-                ly = s[0] - fy
-                lx = s[1] - fx
-                y0 = int(fy)
-                x0 = int(fx)
+                y0, x0, ly, lx = sample_cell(off, b, pix, r, col, pos, P, d)
                 v = zero
                 for c in range(4):
                     yy = y0 + c // 2
                     xx = x0 + c % 2
-                    wy = wp.where(c // 2 == 0, one - ly, ly)
-                    wx = wp.where(c % 2 == 0, one - lx, lx)
+                    wy, wx = corner_weights(c, ly, lx)
                     ok = corner_ok(yy, xx, H, W)
                     val = S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)]
                     v += wp.where(ok != 0, wy * wx * val, zero)
@@ -87,13 +88,7 @@ def kernels(dtype, k: int) -> dict:
         zero = dtype(0.0)
         one = dtype(1.0)
         for pos in range(kk):
-            s = sample(off, b, pix, r, col, pos, P, d)
-            fy = wp.floor(s[0])
-            fx = wp.floor(s[1])
-            ly = s[0] - fy
-            lx = s[1] - fx
-            y0 = int(fy)
-            x0 = int(fx)
+            y0, x0, ly, lx = sample_cell(off, b, pix, r, col, pos, P, d)
             a = aff[(b * kk + pos) * P + pix]
             g_a = zero
             g_y = zero
@@ -107,8 +102,7 @@ def kernels(dtype, k: int) -> dict:
                 for c in range(4):
                     yy = y0 + c // 2
                     xx = x0 + c % 2
-                    wy = wp.where(c // 2 == 0, one - ly, ly)
-                    wx = wp.where(c % 2 == 0, one - lx, lx)
+                    wy, wx = corner_weights(c, ly, lx)
                     dwy = wp.where(c // 2 == 0, -one, one)  # d(wy)/dy
                     dwx = wp.where(c % 2 == 0, -one, one)
                     ok = corner_ok(yy, xx, H, W)
@@ -134,9 +128,7 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         for pos in range(kk):
-            s = sample(off, b, pix, r, col, pos, P, d)
-            y0 = int(wp.floor(s[0]))
-            x0 = int(wp.floor(s[1]))
+            y0, x0, _ly, _lx = sample_cell(off, b, pix, r, col, pos, P, d)
             for c in range(4):
                 yy = y0 + c // 2
                 xx = x0 + c % 2
@@ -188,7 +180,6 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b = tid // P
         j = tid - b * P
-        one = dtype(1.0)
         lo = rowptr[tid]
         hi = rowptr[tid + 1]
         for ch in range(C):
@@ -201,11 +192,8 @@ def kernels(dtype, k: int) -> dict:
                 src = sp // kk - b * P
                 r = src // W
                 col = src - r * W
-                s = sample(off, b, src, r, col, pos, P, d)
-                ly = s[0] - wp.floor(s[0])
-                lx = s[1] - wp.floor(s[1])
-                wy = wp.where(c // 2 == 0, one - ly, ly)
-                wx = wp.where(c % 2 == 0, one - lx, lx)
+                _y0, _x0, ly, lx = sample_cell(off, b, src, r, col, pos, P, d)
+                wy, wx = corner_weights(c, ly, lx)
                 total += aff[(b * kk + pos) * P + src] * wy * wx * h[(b * C + ch) * P + src]
             gS[(b * C + ch) * P + j] = total
 
