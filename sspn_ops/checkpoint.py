@@ -62,7 +62,12 @@ def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cp
 
 def model_from_checkpoint(path: PathLike, *, backend: Any = None, map_location: Union[str, torch.device] = "cpu") -> torch.nn.Module:
     """Rebuilds the trained model of a checkpoint, in eval mode."""
-    state = load_checkpoint(path, map_location)
+    return model_from_state(load_checkpoint(path, map_location), path, backend=backend)
+
+
+def model_from_state(state: dict[str, Any], path: PathLike, *, backend: Any = None) -> torch.nn.Module:
+    """The trained model of a checkpoint already loaded by :func:`load_checkpoint` (``path``
+    only names it in errors), in eval mode."""
     cfg = state["config"]
     if not isinstance(cfg, dict) or not {"model", "max_depth"} <= set(cfg):
         raise ValueError(f"{str(path)!r} is not an sspn-ops training checkpoint (its 'config' lacks 'model' and "

@@ -151,12 +151,12 @@ def _eval(args: argparse.Namespace) -> int:
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from .checkpoint import load_checkpoint, model_from_checkpoint
+    from .checkpoint import load_checkpoint, model_from_state
     from .evaluation import evaluate, paper_table
 
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     state = load_checkpoint(args.checkpoint)
-    model = model_from_checkpoint(args.checkpoint, backend=args.backend).to(device)
+    model = model_from_state(state, args.checkpoint, backend=args.backend).to(device)
     data = _dataset(args, args.root, training=False)
     bar = tqdm(total=len(data), desc="eval", disable=args.quiet, leave=False, file=sys.stderr)
     metrics = evaluate(model, DataLoader(data, batch_size=1, num_workers=args.workers), device, progress=bar)
