@@ -24,9 +24,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops.bench import machine_description  # noqa: E402
-from sspn_ops.loss import multiscale_l1_loss  # noqa: E402
 from sspn_ops.memory import peak_memory  # noqa: E402
 from sspn_ops.models import MODELS, build_model  # noqa: E402
+from sspn_ops.training import train_step  # noqa: E402
 
 BACKENDS = {"fused": None, "reference": "reference"}
 
@@ -91,13 +91,7 @@ def training(name, args, device):
     scaler = torch.amp.GradScaler("cuda", enabled=args.amp == "fp16")
 
     def step():
-        with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
-            out = model(rgb, sparse, mask)
-        loss = multiscale_l1_loss(out["scales"], gt)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(opt)
-        scaler.update()
+        train_step(model, opt, scaler, rgb, sparse, mask, gt, amp)
 
     seconds = time_call(step, device, max(1, args.warmup), max(3, args.repeat // 3))
     return {"model": name, "amp": args.amp, "images_per_s": args.train_batch / seconds, "ms_per_step": seconds * 1000}

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from model_speed import inputs
-from sspn_ops.loss import multiscale_l1_loss
 from sspn_ops.memory import peak_memory
 from sspn_ops.models import MODELS, build_model
+from sspn_ops.training import train_step
 
 OPS = {"fused": None, "reference": "reference"}
 
@@ -49,11 +49,10 @@ def test_training_step(benchmark, bench_config, name):
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     rgb, sparse, mask, gt = inputs(6, 448, 608, device)
 
+    scaler = torch.amp.GradScaler(device.type, enabled=False)
+
     def step():
-        loss = multiscale_l1_loss(model(rgb, sparse, mask)["scales"], gt)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        train_step(model, opt, scaler, rgb, sparse, mask, gt)
         _sync(device)
 
     step()

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 import torch
+from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from . import distributed
@@ -118,6 +119,21 @@ def _steps_per_epoch(n: int, cfg: TrainConfig, world: int) -> int:
     return math.ceil(n / world) // (cfg.batch_size // world)
 
 
+def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, rgb: Tensor,
+               sparse: Tensor, mask: Tensor, gt: Tensor, amp_dtype: Optional[torch.dtype] = None) -> Tensor:
+    """One optimisation step: forward (under autocast when ``amp_dtype`` is given), the
+    multi-scale L1 loss in float32, backward through the scaler, optimizer step. Returns the loss.
+    rgb (B,3,H,W) in [0,1]; sparse, mask, gt (B,1,H,W), depths in metres."""
+    with torch.autocast(rgb.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+        pred = net(rgb, sparse, mask)
+    loss = multiscale_l1_loss(pred["scales"], gt)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+    return loss
+
+
 def train(cfg: TrainConfig, train_set: Dataset, val_set: Optional[Dataset] = None, *, resume: bool = False) -> dict:
     """Trains ``cfg.model`` on ``train_set`` (a :mod:`sspn_ops.data` dataset), evaluating on
     ``val_set`` after every ``eval_every`` epochs; with ``resume`` continues from
@@ -210,13 +226,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
             if step - epoch * steps_per_epoch >= steps_per_epoch or step >= total_steps:
                 break
             rgb, sparse, mask, gt = (batch[k].to(ctx.device, non_blocking=True) for k in ("rgb", "sparse", "mask", "gt"))
-            with torch.autocast(ctx.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                pred = net(rgb, sparse, mask)
-            loss = multiscale_l1_loss(pred["scales"], gt)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
+            loss = train_step(net, optimizer, scaler, rgb, sparse, mask, gt, amp_dtype)
             step += 1
             value = float(distributed.all_mean(loss.detach(), ctx))
             running = value if running is None else 0.9 * running + 0.1 * value
