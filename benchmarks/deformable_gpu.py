@@ -6,19 +6,37 @@ sparse blended before each step, forward and forward+backward, in one run:
 - ``reference`` and ``compiled``: sspn_ops' pure-PyTorch reference, eager and torch.compile'd;
 - ``warp`` and ``warp+graph``: our backend, called eagerly and replayed as a CUDA graph.
 
-Prints medians (CUDA events around each run), the ratios against torchvision, the reference and
-compiled, the extra peak memory, and the largest per-step difference from torchvision.
-Run on the GPU machine: python3 benchmarks/deformable_gpu.py [--repeat 50]
+First prints the largest per-step difference of ``warp`` from torchvision (3 steps), then the
+table header, then one row per (mode, implementation) as soon as it is measured, so that a run
+cut short still shows what it measured. A row holds the median (CUDA events around each run),
+the ratios against torchvision, the eager reference and compiled of the same mode ("-" where
+that baseline was not measured, or not yet: the baselines run first in each mode), the extra
+peak memory, and the first call in seconds: for ``compiled`` that is torch.compile's compile
+time, which for 18 steps forward+backward can take minutes; for ``warp+graph`` the capture.
+An implementation that fails prints its row with the reason and the run goes on.
+
+Run on the GPU machine:
+    python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph]
 """
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
+import time
+from pathlib import Path
 
 import torch
 
-from sspn_ops import deformable_propagate, reference
-from sspn_ops.bench import captured
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sspn_ops import deformable_propagate, reference  # noqa: E402
+from sspn_ops.bench import captured  # noqa: E402
+
+MODES = ("forward", "forward+backward")
+# The baselines come first so that every later row of a mode can show its ratios.
+IMPLS = ("torchvision", "reference", "compiled", "warp", "warp+graph")
+BASELINES = ("torchvision", "reference", "compiled")
 
 
 def torchvision_loop(x, aff, off, *, iterations, sparse, sparse_weight, kernel_size=3, dilation=1):
@@ -46,14 +64,22 @@ def inputs(B=1, H=640, W=960, device="cuda", grad=False, seed=0):
     return ts
 
 
-def implementations():
-    ours = lambda backend: (lambda x, a, o, **kw: deformable_propagate(x, a, o, backend=backend, inject="before", **kw))
-    ref = lambda x, a, o, **kw: reference.deformable_propagate(x, a, o, inject="before", **kw)
-    return {"torchvision": torchvision_loop, "reference": ref, "compiled": torch.compile(ref, fullgraph=True),
-            "warp": ours("warp")}
+def implementation(name):
+    """The propagation function of `name` (one of IMPLS; "+graph" is applied by the caller)."""
+    ref = lambda x, a, o, **kw: reference.deformable_propagate(x, a, o, inject="before", **kw)  # noqa: E731
+    if name == "torchvision":
+        return torchvision_loop
+    if name == "reference":
+        return ref
+    if name == "compiled":
+        # Each mode's first call compiles: no_grad and autograd are different graphs to dynamo.
+        return torch.compile(ref, fullgraph=True)
+    if name in ("warp", "warp+graph"):
+        return lambda x, a, o, **kw: deformable_propagate(x, a, o, backend="warp", inject="before", **kw)
+    raise ValueError(f"implementation {name!r} is not one of {', '.join(IMPLS)}")
 
 
-def timed(fn, repeat, warmup=3):
+def timed(fn, repeat, warmup=2):
     for _ in range(warmup):
         fn()
     torch.cuda.synchronize()
@@ -72,15 +98,58 @@ def timed(fn, repeat, warmup=3):
     return statistics.median(times), (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
+def measure(name, mode, args):
+    """(median ms, extra peak MiB, first call s) of `name` in `mode`."""
+    x, aff, off, sparse, mask = inputs(grad=mode != "forward")
+    kw = dict(iterations=args.steps, sparse=sparse, sparse_weight=mask)
+    f = implementation(name)
+
+    def once():
+        if mode == "forward":
+            with torch.no_grad():
+                f(x, aff, off, **kw)
+        else:
+            y = f(x, aff, off, **kw)
+            torch.autograd.grad(y.sum(), (aff, off))
+
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    run = captured(once, torch.device("cuda")) if name.endswith("+graph") else once
+    run()
+    torch.cuda.synchronize()
+    first = time.perf_counter() - t0
+    ms, mib = timed(run, args.repeat)
+    return ms, mib, first
+
+
+def one_line(exc):
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def parse_impls(text):
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in IMPLS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"{text!r}: unknown {', '.join(unknown) or '(empty)'}; "
+                                         f"choose from {','.join(IMPLS)}")
+    return [n for n in IMPLS if n in names]  # baselines first whatever order was given
+
+
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description="NLSPN-style deformable propagation (18 steps, 960x640) on the GPU: "
+                                             "torchvision vs our reference, compiled and warp backend")
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--steps", type=int, default=18)
+    ap.add_argument("--impls", type=parse_impls, default=list(IMPLS),
+                    help=f"comma list of implementations to time (default all: {','.join(IMPLS)})")
     args = ap.parse_args()
-    impls = implementations()
+    if not torch.cuda.is_available():
+        ap.error("needs a CUDA device (torch.cuda.is_available() is False)")
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; NLSPN-style {args.steps} steps, k=3, "
-          f"B=1 960x640 fp32, median of {args.repeat}")
-    # Exactness: our step against torchvision's, one step at a time.
+          f"B=1 960x640 fp32, median of {args.repeat}", flush=True)
+    # Exactness: our step against torchvision's, one step at a time, so that drift over the 18
+    # steps does not hide (or pass for) a wrong step.
     x, aff, off, sparse, mask = inputs()
     worst = 0.0
     with torch.no_grad():
@@ -90,28 +159,23 @@ def main():
             got = deformable_propagate(s, aff, off, iterations=1, sparse=sparse, sparse_weight=mask, backend="warp")
             worst = max(worst, (got - want).abs().max().item())
             s = want
-    print(f"largest per-step difference from torchvision: {worst:.2e}")
-    rows = []
-    for mode in ("forward", "forward+backward"):
-        x, aff, off, sparse, mask = inputs(grad=mode != "forward")
-        kw = dict(iterations=args.steps, sparse=sparse, sparse_weight=mask)
-        for name, f in list(impls.items()) + [("warp+graph", impls["warp"])]:
-            def once(f=f):
-                if mode == "forward":
-                    with torch.no_grad():
-                        f(x, aff, off, **kw)
-                else:
-                    y = f(x, aff, off, **kw)
-                    torch.autograd.grad(y.sum(), (aff, off))
-
-            run = captured(once, torch.device("cuda")) if name.endswith("+graph") else once
-            ms, mib = timed(run, args.repeat)
-            rows.append((mode, name, ms, mib))
-    base = {(m, n): ms for m, n, ms, _ in rows}
-    print(f"{'mode':17s} {'impl':12s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} {'peak MiB':>8s}")
-    for mode, name, ms, mib in rows:
-        r = [base[(mode, b)] / ms for b in ("torchvision", "reference", "compiled")]
-        print(f"{mode:17s} {name:12s} {ms:9.3f} {r[0]:5.1f}x {r[1]:7.1f}x {r[2]:10.1f}x {mib:8.0f}")
+    print(f"largest per-step difference from torchvision: {worst:.2e}", flush=True)
+    del x, aff, off, sparse, mask, s, want, got
+    print(f"{'mode':17s} {'impl':12s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} "
+          f"{'peak MiB':>8s} {'1st call s':>10s}", flush=True)
+    for mode in MODES:
+        base = {}
+        for name in args.impls:
+            try:
+                ms, mib, first = measure(name, mode, args)
+            except Exception as exc:  # noqa: BLE001 -- one failing implementation must not cost the rest of the table
+                print(f"{mode:17s} {name:12s} failed: {one_line(exc)}", flush=True)
+                continue
+            if name in BASELINES:
+                base[name] = ms
+            r = [f"{base[b] / ms:.1f}x" if b in base else "-" for b in BASELINES]
+            print(f"{mode:17s} {name:12s} {ms:9.3f} {r[0]:>6s} {r[1]:>8s} {r[2]:>11s} {mib:8.0f} {first:10.2f}",
+                  flush=True)
 
 
 if __name__ == "__main__":
