@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One call on the GPU machine (see README, "GPU"): builds the extension in place, then runs the
-# stages named as arguments, logs under $OUT. Stages: tests, profile, bench-sspn, bench-train,
-# bench-cspn, deformable, completion, models. The GPU machine has torch, torchvision and Triton
+# stages named as arguments, logs under $OUT. Stages: tests, profile, levels, bench-sspn,
+# bench-train, bench-cspn, deformable, deformable-compiled, completion, models, models-configs. The GPU machine has torch, torchvision and Triton
 # but not OpenCV or h5py: the completion stage needs an opencv-python-headless wheel
 # carried over and installed into the same --target as Warp (README, "GPU").
 set -uo pipefail
@@ -27,16 +27,25 @@ for stage in "$@"; do
       python3 -m sspn_ops bench --device cuda --workloads cspn --repeat 100 --warmup 5 --quiet \
         --json "$OUT/bench_cspn.json" 2>&1 | tee "$OUT/bench_cspn.txt" ;;
     profile)
-      for fused in 1 0; do for mode in forward forward+backward; do
-        SSPN_OPS_WARP_FUSED=$fused python3 benchmarks/profile_gpu.py --impl warp+graph --mode $mode 2>&1 \
+      for mode in forward forward+backward; do
+        python3 benchmarks/profile_gpu.py --impl warp+graph --mode $mode 2>&1 \
           | grep -v Warning | grep -v _warn_once | tee -a "$OUT/profile.txt" | head -12
-      done; done ;;
+      done ;;
+    levels)
+      python3 benchmarks/step_levels.py --compiled 2>&1 | tee "$OUT/levels.txt" ;;
     deformable)
-      python3 benchmarks/deformable_gpu.py --repeat 30 2>&1 | tee "$OUT/deformable.txt" ;;
+      # torch.compile of the 18-step reference takes minutes (forward+backward): its own stage.
+      python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,reference,warp,warp+graph 2>&1 \
+        | tee "$OUT/deformable.txt" ;;
+    deformable-compiled)
+      python3 benchmarks/deformable_gpu.py --repeat 10 2>&1 | tee "$OUT/deformable_all.txt" ;;
     completion)
       python3 benchmarks/completion_speed.py --device cuda 2>&1 | tee "$OUT/completion.txt" ;;
     models)
       python3 benchmarks/model_speed.py --device cuda 2>&1 | tee "$OUT/models.txt" ;;
+    models-configs)
+      python3 benchmarks/model_speed.py --device cuda --no-train --configs eager-fp32,eager-tf32,graph-fp32,graph-tf32 \
+        --json "$OUT/models_configs.json" 2>&1 | tee "$OUT/models_configs.txt" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done

@@ -50,7 +50,9 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     return out, states
 
 
-def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject):
+def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject,
+              sparse_grads):
+    # sparse_grads is not used: the C++ kernels compute every gradient (custom_op.py drops them).
     _require_extension()
     grad_out, x, affinity, confidence, sparse, sparse_weight = _contiguous(grad_out, x, affinity, confidence, sparse, sparse_weight)
     if states.numel() == 0:  # nothing propagates (no iterations or an empty input)

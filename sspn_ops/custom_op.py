@@ -65,20 +65,27 @@ def register_propagate_ops(name: str, forward_impl: Callable, backward_impl: Cal
     @torch.library.custom_op(f"sspn_ops::dilated_propagate_{name}_backward", mutates_args=(), device_types=device_types)
     def backward(grad_out: Tensor, x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
                  sparse_weight: Optional[Tensor], states: Tensor, kernel_size: int, dilation: int, iterations: int,
-                 center: str, padding: str, inject: str) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+                 center: str, padding: str, inject: str, sparse_grads: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        # sparse_grads False: the gradients of sparse and sparse_weight come back empty (the
+        # usual case, sparse depth is data; a backend may then skip two planes of work/memory).
         if states.numel() == 0 and iterations > 0 and x.numel() > 0:
             # The forward ran without saving (under no_grad, or the op called directly): recompute.
             _, states = forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations,
                                 center, padding, inject, True)
-        return backward_impl(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size,
-                             dilation, iterations, center, padding, inject)
+        gx, ga, gq, gs, gsw = backward_impl(grad_out, x, affinity, confidence, sparse, sparse_weight, states,
+                                            kernel_size, dilation, iterations, center, padding, inject, sparse_grads)
+        if not sparse_grads:
+            gs, gsw = x.new_empty(0), x.new_empty(0)
+        return gx, ga, gq, gs, gsw
 
     @backward.register_fake
-    def _(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject):
+    def _(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject,
+          sparse_grads):
         def like(t):
             return t.new_empty(t.shape) if t is not None else x.new_empty(0)
 
-        return like(x), like(affinity), like(confidence), like(sparse), like(sparse_weight)
+        gs, gsw = (like(sparse), like(sparse_weight)) if sparse_grads else (x.new_empty(0), x.new_empty(0))
+        return like(x), like(affinity), like(confidence), gs, gsw
 
     def setup_context(ctx, inputs, output):
         x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject, _ = inputs
@@ -89,9 +96,11 @@ def register_propagate_ops(name: str, forward_impl: Callable, backward_impl: Cal
 
     def autograd_backward(ctx, grad_out, _grad_states):
         x, affinity, confidence, sparse, sparse_weight, states = ctx.saved_tensors
-        gx, ga, gq, gs, gsw = backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, *ctx.options)
-        return (gx, ga, gq if confidence is not None else None, gs if sparse is not None else None,
-                gsw if sparse_weight is not None else None, None, None, None, None, None, None, None)
+        sparse_grads = bool(ctx.needs_input_grad[3] or ctx.needs_input_grad[4])
+        gx, ga, gq, gs, gsw = backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, *ctx.options,
+                                       sparse_grads)
+        return (gx, ga, gq if confidence is not None else None, gs if sparse is not None and sparse_grads else None,
+                gsw if sparse_weight is not None and sparse_grads else None, None, None, None, None, None, None, None)
 
     torch.library.register_autograd(f"sspn_ops::dilated_propagate_{name}", autograd_backward, setup_context=setup_context)
     return PropagateOps(forward, backward)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import os
 import threading
 import time
 from typing import Optional
@@ -132,55 +131,6 @@ def _check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
                          f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch")
 
 
-# Blocks per multiprocessor of a fused launch: the kernels' launch bounds (warp_kernels.KERNEL)
-# guarantee that this many fit on every multiprocessor, so the whole grid is resident at once,
-# which the grid barrier between steps needs.
-_FUSED_BLOCKS_PER_SM = 4
-# Whether fused launches are on unless SSPN_OPS_WARP_FUSED says otherwise.
-FUSED_DEFAULT = "0"
-_BARRIERS: dict = {}
-
-
-def fused_enabled(device: torch.device, iterations: int) -> bool:
-    """Whether a call runs all its steps in one launch (CUDA only; Warp's CPU device runs a
-    launch's threads one after another, where a grid barrier cannot work; SSPN_OPS_WARP_FUSED=serial
-    runs them there in one thread, for tests). On CUDA with SSPN_OPS_WARP_FUSED=1 (FUSED_DEFAULT
-    is "0" until the fused kernels have been timed on a GPU: benchmarks/NOTES.md, v5), never
-    under an MPS thread limit, where the grid might not be resident at once."""
-    mode = os.environ.get("SSPN_OPS_WARP_FUSED", FUSED_DEFAULT)
-    if iterations < 2:
-        return False
-    if device.type != "cuda":
-        # Tests only: one thread does every pixel of a step, so the barrier is trivially met
-        # and the fused kernels' logic is checked on Warp's CPU device.
-        return mode == "serial"
-    return mode != "0" and not os.environ.get("CUDA_MPS_ACTIVE_THREAD_PERCENTAGE")
-
-
-def _fused_threads(device: torch.device, pixels: int, block: int) -> int:
-    if device.type != "cuda":
-        return 1
-    sms = torch.cuda.get_device_properties(device).multi_processor_count
-    blocks = min(_FUSED_BLOCKS_PER_SM * sms, -(-pixels // block))
-    return blocks * block
-
-
-def _barrier(device: torch.device) -> Tensor:
-    """The grid barrier's counters for torch's current stream (one per stream, so that fused
-    launches on two streams never share one); made once, reused by every launch."""
-    key = (device.index, torch.cuda.current_stream(device).cuda_stream) if device.type == "cuda" else ("cpu",)
-    bar = _BARRIERS.get(key)
-    if bar is None:
-        bar = _BARRIERS[key] = torch.zeros(4, dtype=torch.int32, device=device)
-    return bar
-
-
-def barrier_failures() -> int:
-    """How many streams' fused launches hit the barrier timeout (a grid that was not resident at
-    once; their results are wrong). Synchronises; for tests and diagnostics."""
-    return sum(int(bar[2].item() != 0) for bar in _BARRIERS.values())
-
-
 def _contiguous(*ts):
     return [None if t is None else t.contiguous() for t in ts]
 
@@ -206,12 +156,8 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     # Buffers as (array, slot): the saved states are one (T*B,C,H,W) array indexed by step.
     a_out = L.arr(out)
     states4 = L.arr(states) if save_states else None
-    fused = fused_enabled(x.device, T)
     if save_states:
         S = (states4, 0)
-    elif fused:  # the fused kernel ping-pongs between the two slots of one buffer
-        work = x.new_empty((2, *x.shape))
-        S = (L.arr(work), 0)
     elif has_sparse and inject == "before":
         S = (L.arr(torch.empty_like(x)), 0)
     else:
@@ -220,14 +166,6 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
         L.launch("blend", dims, a_x, a_s, a_sw, S[0], C, H, W)  # into slot 0 of S
     elif save_states:
         states[0].copy_(x)
-    elif fused:
-        work[0].copy_(x)
-    if fused:
-        NT = _fused_threads(x.device, dims, L.block)
-        L.launch("forward_fused", NT, S[0], a_x, a_aff, a_q, a_s, a_sw, a_out, L.arr(_barrier(x.device)), B, C, H,
-                 W, K, dilation, T, int(save_states), int(has_sparse), int(inject == "after"), *flags, NT)
-        L.done()
-        return out, states
     spare = (L.arr(torch.empty_like(x)), 0) if not save_states and T > 1 else None
     step = None
     for t in range(T):
@@ -250,14 +188,17 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
     return out, states
 
 
-def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject):
+def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center, padding, inject,
+              sparse_grads):
     if IMPORT_ERROR:
         raise RuntimeError(IMPORT_ERROR)
     grad_out, x, affinity, confidence, sparse, sparse_weight = _contiguous(grad_out, x, affinity, confidence, sparse, sparse_weight)
     B, C, H, W = x.shape
     T = iterations
     gx, ga = torch.empty_like(x), torch.empty_like(affinity)
-    gq, gs, gsw = (empty_like_or_none(t) for t in (confidence, sparse, sparse_weight))
+    gq = empty_like_or_none(confidence)
+    # Without sparse_grads, two planes fewer at the backward's peak (1-element dummies instead).
+    gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
     if T == 0 or x.numel() == 0:
         gx.copy_(grad_out)
         for g in (ga, gq, gs, gsw):
@@ -279,26 +220,22 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
     L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), H, W, K, dilation, derived, has_conf)
     a_wcp, a_gx = L.arr(wcp), L.arr(gx)
-    if fused_enabled(x.device, T):
-        NT = _fused_threads(x.device, dims, L.block)
-        L.launch("backward_fused", NT, hist4, a_wcp, a_aff, a_q, a_sw, a_gx, L.arr(_barrier(x.device)), B, C, H, W, K,
-                 dilation, T, has_sparse, int(inject == "after"), *flags, NT)
-    else:
-        step = None
-        for t in range(T - 1, -1, -1):
-            do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
-            gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
-            if step is None:
-                step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W,
-                                                          K, dilation, do_blend, *flags))
-            else:
-                for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
-                    step.set_param_at_index_from_ctype(i, v)
-            step.launch(L.stream)
+    step = None
+    for t in range(T - 1, -1, -1):
+        do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
+        gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
+        if step is None:
+            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W,
+                                                      K, dilation, do_blend, *flags))
+        else:
+            for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
+                step.set_param_at_index_from_ctype(i, v)
+        step.launch(L.stream)
     states4 = L.arr(states.contiguous())
     a_ga = L.arr(ga)
     L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, a_ga,
-             L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(inject == "after"), *flags)
+             L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(gs is not None), int(inject == "after"),
+             *flags)
     if has_conf:
         L.launch("confidence_grad", dims, a_aff, a_ga, L.arr(gq), H, W, K, dilation, derived)
         L.launch("apply_confidence", dims, a_ga, a_q, H, W, K, dilation, derived)

@@ -22,46 +22,6 @@ import warp as wp
 BLOCK = 256  # threads per block of every launch (the launch bounds below assume it)
 
 
-# A grid-wide barrier for kernels whose blocks are all resident at once (the fused kernels;
-# warp_backend.py sizes their grid from the multiprocessor count and the launch bounds). The
-# arrival counter (bar[0]) is back at 0 after every barrier and bar[1] counts generations, so
-# the buffer is reused across launches without a reset. A barrier that waits more than ~10 s
-# (a grid that was not co-resident, e.g. under an MPS limit) sets bar[2] and stops waiting
-# instead of hanging the GPU: the result is then wrong, and warp_backend reports it.
-_GRID_SYNC = r"""
-#if defined(__CUDA_ARCH__)
-    __syncthreads();
-    if (threadIdx.x == 0) {
-        unsigned int* count = reinterpret_cast<unsigned int*>(bar.data);
-        volatile unsigned int* gen = count + 1;
-        volatile unsigned int* failed = count + 2;
-        if (*failed == 0u) {
-            const unsigned int g = *gen;
-            __threadfence();
-            if (atomicAdd(count, 1u) == gridDim.x * gridDim.y * gridDim.z - 1) {
-                atomicExch(count, 0u);
-                __threadfence();
-                atomicAdd(count + 1, 1u);
-            } else {
-                const long long start = clock64();
-                while (*gen == g) {
-                    __nanosleep(20);
-                    if (clock64() - start > 20000000000LL) { *failed = 1u; break; }
-                }
-            }
-            __threadfence();
-        }
-    }
-    __syncthreads();
-#endif
-"""
-
-
-@wp.func_native(_GRID_SYNC)
-def grid_sync(bar: wp.array(dtype=wp.int32)):
-    ...
-
-
 @wp.func
 def pixel_of(tid: int, H: int, W: int):
     """Batch index, index within the plane, row and column of flat pixel `tid` of a (B,H,W) grid."""
@@ -196,41 +156,6 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                       current, has_conf, wp.tid())
 
     @KERNEL
-    def forward_fused(work: wp.array(dtype=dtype), x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                      conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                      out: wp.array(dtype=dtype), bar: wp.array(dtype=wp.int32), B: int, C: int, H: int, W: int,
-                      K: int, d: int, T: int, save: int, has_sparse: int, inject_after: int, derived: int,
-                      current: int, has_conf: int, NT: int):
-        # All T steps in one launch of co-resident blocks, a grid barrier between steps; each
-        # thread takes pixels tid, tid + NT, ... Step t reads work slot t (save: the states the
-        # backward needs) or t % 2 (ping-pong) and writes the next slot, the last step `out`.
-        # The affinity, confidence and sparse planes stay in L2 from one step to the next.
-        tid = wp.tid()
-        total = B * H * W
-        for t in range(T):
-            if t > 0:
-                grid_sync(bar)
-            ss = t % 2
-            ds = (t + 1) % 2
-            if save != 0:
-                ss = t
-                ds = t + 1
-            do_blend = 0
-            if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
-                do_blend = 1
-            # One call site (the destination chosen before it): two inlined copies of the
-            # step spilled registers (ptxas -v).
-            dst = work
-            if t + 1 == T:
-                dst = out
-                ds = 0
-            i = tid
-            while i < total:
-                forward_pixel(work, ss, x0, aff, conf, sparse, sw, dst, ds, B, C, H, W, K, d, do_blend, derived,
-                              current, has_conf, i)
-                i += NT
-
-    @KERNEL
     def centre_weight(aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), wc_out: wp.array(dtype=dtype),
                       H: int, W: int, K: int, d: int, derived: int, has_conf: int):
         tid = wp.tid()
@@ -309,40 +234,14 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         backward_pixel(gin, gin_slot, wcp, aff, conf, sw, gout, gout_slot, B, C, H, W, K, d, do_blend, derived,
                        current, has_conf, wp.tid())
 
-    @KERNEL
-    def backward_fused(hist: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                       conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
-                       bar: wp.array(dtype=wp.int32), B: int, C: int, H: int, W: int, K: int, d: int, T: int,
-                       has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int, NT: int):
-        # The backward sweep in one launch (see forward_fused): hist slot t holds dL/dS_{t+1};
-        # step t writes slot t-1, step 0 grad_x.
-        tid = wp.tid()
-        total = B * H * W
-        for u in range(T):
-            t = T - 1 - u
-            if u > 0:
-                grid_sync(bar)
-            do_blend = 0
-            if has_sparse != 0 and (inject_after != 0 or t + 1 < T):
-                do_blend = 1
-            dst = hist
-            dslot = t - 1
-            if t == 0:
-                dst = grad_x
-                dslot = 0
-            i = tid
-            while i < total:
-                backward_pixel(hist, t, wcp, aff, conf, sw, dst, dslot, B, C, H, W, K, d, do_blend, derived, current,
-                               has_conf, i)
-                i += NT
-
     @HEAVY_KERNEL
     def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), x: wp.array(dtype=dtype),
                    aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
                    sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
                    grad_aff: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
                    grad_sw: wp.array(dtype=dtype), T: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                   has_sparse: int, inject_after: int, derived: int, current: int, has_conf: int):
+                   has_sparse: int, sparse_grads: int, inject_after: int, derived: int, current: int,
+                   has_conf: int):
         # Per pixel i, over all steps and channels, in one sweep (steps outer, neighbours
         # unrolled inside, so that a step's loads are independent and in flight together):
         # G_n = sum h_t S_t(nb_n), G_c = sum h_t Y_t, with h_t = (1-sw) dL/dS_{t+1} on blending
@@ -413,9 +312,9 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                 gw += (sp - xv) * gS0
                 gx = (one - w_s) * gS0
             grad_x[xi] = wp.where(current == 0, gx + g0, gx)
-            if has_sparse != 0:
+            if sparse_grads != 0:
                 grad_sparse[xi] = gs
-        if has_sparse != 0:
+        if sparse_grads != 0:
             grad_sw[b * P + rem] = gw
         if derived == 0:
             grad_aff[a_base + centre * P] = gc
@@ -474,8 +373,6 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     return {
         "blend": blend,
         "forward_step": forward_step,
-        "forward_fused": forward_fused,
-        "backward_fused": backward_fused,
         "centre_weight": centre_weight,
         "backward_step": backward_step,
         "accumulate": accumulate,

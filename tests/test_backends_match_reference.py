@@ -68,16 +68,19 @@ def test_half_precision_gradients_flow(backend):
         assert g.dtype == torch.bfloat16 and g.shape == t.shape and torch.isfinite(g).all()
 
 
-@pytest.mark.skipif("warp" not in BACKENDS, reason="warp-lang not installed")
-@pytest.mark.parametrize("case", OPTION_CASES[::2] + FUSED_CASES, ids=lambda c: c.id)
-def test_warp_fused_kernels_match_reference(case, monkeypatch):
-    """The one-launch-per-call kernels the GPU uses (grid barrier between steps), run on Warp's
-    CPU device in one thread: their slot bookkeeping and sweep order against the reference."""
-    monkeypatch.setenv("SSPN_OPS_WARP_FUSED", "serial")
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", [c for c in OPTION_CASES + FUSED_CASES if c.sparse][::3], ids=lambda c: c.id)
+def test_gradients_when_sparse_inputs_need_none(backend, case):
+    """Sparse depth is data in training: the backward then skips the sparse gradients (two planes
+    fewer in the warp backend); the other gradients must not change."""
     inputs = make_inputs(case, requires_grad=True)
+    for name in ("sparse", "sparse_weight"):
+        inputs[name] = inputs[name].detach()
+    names = [k for k, v in inputs.items() if v is not None and v.requires_grad]
     ref = call(reference.dilated_propagate, inputs, case)
-    out = call(dilated_propagate, inputs, case, backend="warp")
-    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
-    for name, g_ref, g_out in zip([k for k, v in inputs.items() if v is not None], _grads(ref, inputs), _grads(out, inputs)):
+    out = call(dilated_propagate, inputs, case, backend=backend)
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=out.dtype)
+    wrt = [inputs[k] for k in names]
+    for name, g_ref, g_out in zip(names, torch.autograd.grad(ref, wrt, g, allow_unused=True), torch.autograd.grad(out, wrt, g)):
         g_ref = torch.zeros_like(inputs[name]) if g_ref is None else g_ref
         torch.testing.assert_close(g_out, g_ref, rtol=0, atol=1e-9, msg=lambda m: f"gradient of {name}: {m}")

@@ -99,14 +99,10 @@ def test_half_precision_within_same_dtype_reference_error(backend, dtype):
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
-@pytest.mark.parametrize("fused", ["1", "0"])
 @pytest.mark.parametrize("shape", [(1, 1, 700, 1000), (2, 3, 61, 47)])
-def test_warp_fused_and_per_step_launches_match_reference(fused, shape, monkeypatch):
-    """Larger than one fused grid (700x1000 > 4 blocks x 256 threads x 132 SMs), so that each
-    thread takes several pixels per step; the barrier must not have timed out."""
-    from sspn_ops import warp_backend
-
-    monkeypatch.setenv("SSPN_OPS_WARP_FUSED", fused)
+def test_warp_matches_reference_on_a_large_and_an_odd_image(shape):
+    """More blocks than the GPU holds at once (700x1000), and a size that is no multiple of the
+    block, with several channels."""
     B, C, H, W = shape
     case = Case(batch=B, channels=C, height=H, width=W, iterations=6, dilation=3)
     inputs = make_inputs(case, device="cuda", requires_grad=True)
@@ -116,7 +112,6 @@ def test_warp_fused_and_per_step_launches_match_reference(fused, shape, monkeypa
     g = torch.randn_like(out)
     for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
         torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
-    assert warp_backend.barrier_failures() == 0
 
 
 def _deformable_inputs(B=2, C=2, H=37, W=29, k=3, device="cuda", dtype=torch.float64, seed=0):

@@ -37,13 +37,14 @@ def test_opcheck_forward_op(backend, case, dtype):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", OPCHECK_CASES[:2], ids=lambda c: c.id)
-def test_opcheck_backward_op(backend, case):
+@pytest.mark.parametrize("sparse_grads", [True, False])
+def test_opcheck_backward_op(backend, case, sparse_grads):
     inputs = make_inputs(case)
     _, states = _op(backend)(*_op_args(case, inputs, True))
     grad = torch.randn_like(inputs["x"])
     o = case.options()
     args = (grad, inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"], states,
-            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"])
+            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], sparse_grads)
     torch.library.opcheck(_op(backend, "_backward").default, args, test_utils=("test_schema", "test_faketensor"))
 
 

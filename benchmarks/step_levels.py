@@ -1,0 +1,149 @@
+"""Where the SSPN forward's GPU time goes, one scale at a time, and how the warp step kernel's
+launch configuration changes it. For each scale of the SSPN schedule at 960x640 (120x80 ..
+960x640, dilation 2..5, confidence and sparse input), 8 steps are captured 10 times into one
+CUDA graph and replayed; the step time is the replay time over 80. The bytes a step must move
+(8 affinity planes, confidence, sparse, its weight, state in and out: 13 planes) over that time
+give an effective bandwidth, set against a device-to-device copy measured in the same run.
+
+Launch variants (threads per block, minimum resident blocks per multiprocessor, which caps the
+registers at 65536 / (threads x blocks)) each run in a fresh process with its own Warp kernel
+cache, so that no compiled module is shared between variants.
+
+Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,128x8,512x2,256x8,256x2]
+        [--compiled]  (also torch.compile of the reference, full resolution only: one compile)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LEVELS = [(80, 120, 2), (160, 240, 3), (320, 480, 4), (640, 960, 5)]  # (H, W, dilation)
+PLANES = 13
+REPS, STEPS = 10, 8
+
+
+def level_inputs(H, W, device):
+    import torch
+
+    from sspn_ops.affinity import normalize_affinity
+
+    g = torch.Generator().manual_seed(0)
+    mask = (torch.rand(1, 1, H, W, generator=g) < 0.01).float()
+    ts = (1 + 9 * torch.rand(1, 1, H, W, generator=g), normalize_affinity(torch.randn(1, 8, H, W, generator=g), "tgass"),
+          torch.rand(1, 1, H, W, generator=g), (1 + 9 * torch.rand(1, 1, H, W, generator=g)) * mask, mask)
+    return [t.to(device) for t in ts]
+
+
+def graph_ms(fn, device) -> float:
+    """Median ms of one replay of a graph holding REPS calls of `fn`."""
+    import statistics
+
+    import torch
+
+    from sspn_ops.bench import captured
+
+    def many():
+        for _ in range(REPS):
+            fn()
+
+    replay = captured(many, device)
+    for _ in range(3):
+        replay()
+    times = []
+    for _ in range(20):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        replay()
+        b.record()
+        b.synchronize()
+        times.append(a.elapsed_time(b))
+    return statistics.median(times)
+
+
+def measure(prop) -> list[dict]:
+    import torch
+
+    device = torch.device("cuda")
+    rows = []
+    for H, W, d in LEVELS:
+        x, aff, conf, sparse, sw = level_inputs(H, W, device)
+
+        def once():
+            with torch.no_grad():
+                prop(x, aff, kernel_size=3, dilation=d, iterations=STEPS, confidence=conf, sparse=sparse,
+                     sparse_weight=sw)
+
+        us = graph_ms(once, device) * 1000 / (REPS * STEPS)
+        rows.append({"H": H, "W": W, "dilation": d, "us_per_step": us, "GBps": PLANES * H * W * 4 / (us * 1e3)})
+    return rows
+
+
+def copy_GBps() -> float:
+    import torch
+
+    src = torch.empty(64 * 2**20, device="cuda")  # 256 MB: far beyond L2
+    dst = torch.empty_like(src)
+    ms = graph_ms(lambda: dst.copy_(src), torch.device("cuda")) / REPS
+    return 2 * src.numel() * 4 / (ms * 1e6)
+
+
+def child(variant: str) -> None:
+    """One launch variant, in this process: patch the block size and launch bounds before any
+    kernel is built, print the rows as JSON."""
+    import warp as wp
+
+    block, blocks = (int(v) for v in variant.split("x"))
+    wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_{variant}"
+    wp.config.quiet = True
+    from sspn_ops import warp_kernels as wk
+    from sspn_ops import dilated_propagate
+
+    wk.BLOCK = block
+    wk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **wk._OPTIONS)
+    wk.HEAVY_KERNEL = wp.kernel(launch_bounds=(block, max(1, blocks // 2)), **wk._OPTIONS)
+    rows = measure(lambda *a, **k: dilated_propagate(*a, backend="warp", **k))
+    print("ROWS" + json.dumps(rows))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="256x4,128x8,512x2,256x8,256x2",
+                    help="threads x minimum blocks per multiprocessor; 256x4 is the shipped one")
+    ap.add_argument("--compiled", action="store_true", help="also torch.compile(reference) at each scale")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(args.child)
+        return 0
+    import torch
+
+    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; SSPN scales, B=1 fp32, {STEPS} steps x {REPS} "
+          f"per graph; device-to-device copy {copy_GBps():.0f} GB/s")
+    table = {}
+    for v in [s for s in args.variants.split(",") if s]:
+        env = dict(os.environ, PYTHONPATH=f"{ROOT}:{os.environ.get('PYTHONPATH', '')}")
+        res = subprocess.run([sys.executable, __file__, "--child", v], capture_output=True, text=True, env=env)
+        line = next((ln for ln in res.stdout.splitlines() if ln.startswith("ROWS")), None)
+        if line is None:
+            print(f"warp {v}: failed ({res.returncode}): {res.stderr.strip().splitlines()[-1:]}")
+            continue
+        table[f"warp {v}"] = json.loads(line[4:])
+    if args.compiled:
+        from sspn_ops import reference
+
+        fn = torch.compile(reference.dilated_propagate, fullgraph=True, dynamic=False)
+        table["compiled"] = measure(fn)
+    print(f"{'impl':14s}" + "".join(f"{f'{W}x{H} d{d}':>22s}" for H, W, d in LEVELS) + f"{'sum of 32 steps':>18s}")
+    for name, rows in table.items():
+        cells = "".join(f"{r['us_per_step']:8.2f} us {r['GBps']:6.0f} GB/s" for r in rows)
+        print(f"{name:14s}{cells}{sum(r['us_per_step'] for r in rows) * STEPS:15.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
