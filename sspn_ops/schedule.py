@@ -29,22 +29,23 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
     """
     B, C, H, W = sparse.shape
     h, w = size
-    dev = sparse.device
-    rows = torch.arange(H, device=dev) * h // H
-    cols = torch.arange(W, device=dev) * w // W
-    cell = (rows[:, None] * w + cols[None, :]).reshape(1, 1, H * W)
-    valid = (weight > 0).to(sparse.dtype).reshape(B, 1, H * W)
-
-    def cell_sum(t: Tensor) -> Tensor:
-        flat = t.reshape(t.shape[0], t.shape[1], H * W)
-        out = flat.new_zeros(t.shape[0], t.shape[1], h * w)
-        return out.scatter_add(2, cell.expand_as(flat), flat)
-
-    count = cell_sum(valid)
+    valid = (weight > 0).to(sparse.dtype)
+    # One stack, one reduction: the valid count, the valid values, the valid weights.
+    stack = torch.cat([valid, sparse * valid, weight * valid], dim=1)
+    if H % h == 0 and W % w == 0:
+        # Cells of equal size (the usual power-of-two scales): a reshape and a sum, with no
+        # atomics, so the result is deterministic on the GPU and a few kernels cheaper.
+        sums = stack.reshape(B, C + 2, h, H // h, w, W // w).sum(dim=(3, 5))
+    else:
+        dev = sparse.device
+        rows = torch.arange(H, device=dev) * h // H
+        cols = torch.arange(W, device=dev) * w // W
+        cell = (rows[:, None] * w + cols[None, :]).reshape(1, 1, H * W)
+        flat = stack.reshape(B, C + 2, H * W)
+        sums = flat.new_zeros(B, C + 2, h * w).scatter_add(2, cell.expand_as(flat), flat).reshape(B, C + 2, h, w)
+    count = sums[:, :1]
     safe = torch.where(count > 0, count, torch.ones_like(count))
-    pooled = (cell_sum(sparse.reshape(B, C, H * W) * valid) / safe).reshape(B, C, h, w)
-    pooled_weight = (cell_sum(weight.reshape(B, 1, H * W) * valid) / safe).reshape(B, 1, h, w)
-    return pooled, pooled_weight
+    return sums[:, 1:1 + C] / safe, sums[:, 1 + C:] / safe
 
 
 def default_dilations(scales: int, coarsest: int = 2) -> list[int]:

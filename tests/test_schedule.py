@@ -61,6 +61,29 @@ def test_pool_sparse_keeps_every_keypoint_and_invents_none():
     torch.testing.assert_close(w[w > 0], torch.ones(4))
 
 
+@pytest.mark.parametrize("H,W,h,w", [(32, 48, 4, 6), (37, 50, 5, 7)], ids=["equal-cells", "unequal-cells"])
+def test_pool_sparse_is_the_mean_over_each_cell(H, W, h, w):
+    """Both paths (reshape-sum for equal cells, scatter otherwise) against a loop over cells:
+    fine pixel (r, c) belongs to cell (r*h // H, c*w // W)."""
+    g = torch.Generator().manual_seed(0)
+    mask = (torch.rand(2, 1, H, W, generator=g) < 0.1) * torch.rand(2, 1, H, W, generator=g)
+    sparse = torch.randn(2, 3, H, W, generator=g, dtype=torch.float64)
+    mask = mask.double()
+    s, wgt = pool_sparse(sparse, mask, (h, w))
+    want_s, want_w = torch.zeros(2, 3, h, w, dtype=torch.float64), torch.zeros(2, 1, h, w, dtype=torch.float64)
+    for i in range(h):
+        for j in range(w):
+            rows = [r for r in range(H) if r * h // H == i]
+            cols = [c for c in range(W) if c * w // W == j]
+            m = mask[:, :, rows][:, :, :, cols]
+            valid = (m > 0).double()
+            n = valid.sum(dim=(2, 3)).clamp(min=1)
+            want_s[:, :, i, j] = (sparse[:, :, rows][:, :, :, cols] * valid).sum(dim=(2, 3)) / n
+            want_w[:, :, i, j] = (m * valid).sum(dim=(2, 3)) / n
+    torch.testing.assert_close(s, want_s, rtol=0, atol=1e-12)
+    torch.testing.assert_close(wgt, want_w, rtol=0, atol=1e-12)
+
+
 def test_bad_schedule_arguments():
     init, affs, confs, sparse, mask, _ = _pyramid()
     with pytest.raises(ValueError, match="iterations has 2 entries, expected 4"):
