@@ -211,11 +211,11 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     has_conf, has_sparse = int(confidence is not None), int(sparse is not None)
     dims = B * H * W
     K = affinity.shape[1]
-    # hist[t] = dL/dS_{t+1}; the sweep fills it from the last step down, and step 0 writes
-    # dL/dS_0 into grad_x.
-    hist = x.new_empty((T, B, C, H, W))
-    hist[T - 1].copy_(grad_out)
-    hist4 = L.arr(hist)
+    # hist[t] = dL/dS_{t+1} for t < T-1 (dL/dS_T is grad_out itself, read in place: one plane
+    # per step less at the peak than a copy); the sweep fills it from the last step down, and
+    # step 0 writes dL/dS_0 into grad_x.
+    hist4 = L.arr(x.new_empty((T - 1, B, C, H, W)) if T > 1 else None)
+    a_go = L.arr(grad_out)
     wcp = x.new_empty((B, 1, H, W))
     a_aff, a_q, a_sw = L.arr(affinity), L.arr(confidence), L.arr(sparse_weight)
     L.launch("centre_weight", dims, a_aff, a_q, L.arr(wcp), H, W, K, dilation, derived, has_conf)
@@ -223,17 +223,18 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     step = None
     for t in range(T - 1, -1, -1):
         do_blend = int(has_sparse and (inject == "after" or t + 1 < T))
+        gin, gin_slot = (a_go, 0) if t == T - 1 else (hist4, t)
         gout, slot = (a_gx, 0) if t == 0 else (hist4, t - 1)
         if step is None:
-            step = L.recorded("backward_step", dims, (hist4, t, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W,
+            step = L.recorded("backward_step", dims, (gin, gin_slot, a_wcp, a_aff, a_q, a_sw, gout, slot, B, C, H, W,
                                                       K, dilation, do_blend, *flags))
         else:
-            for i, v in ((1, t), (6, gout), (7, slot), (14, do_blend)):
+            for i, v in ((0, gin), (1, gin_slot), (6, gout), (7, slot), (14, do_blend)):
                 step.set_param_at_index_from_ctype(i, v)
         step.launch(L.stream)
     states4 = L.arr(states.contiguous())
     a_ga = L.arr(ga)
-    L.launch("accumulate", dims, states4, hist4, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, a_ga,
+    L.launch("accumulate", dims, states4, hist4, a_go, L.arr(x), a_aff, a_q, L.arr(sparse), a_sw, a_wcp, a_gx, a_ga,
              L.arr(gs), L.arr(gsw), T, B, C, H, W, K, dilation, has_sparse, int(gs is not None), int(inject == "after"),
              *flags)
     if has_conf:

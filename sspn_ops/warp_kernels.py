@@ -235,7 +235,8 @@ def kernels(dtype, k: int, zeros: int) -> dict:
                        current, has_conf, wp.tid())
 
     @HEAVY_KERNEL
-    def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), x: wp.array(dtype=dtype),
+    def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), grad_out: wp.array(dtype=dtype),
+                   x: wp.array(dtype=dtype),
                    aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
                    sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
                    grad_aff: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
@@ -247,7 +248,8 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         # G_n = sum h_t S_t(nb_n), G_c = sum h_t Y_t, with h_t = (1-sw) dL/dS_{t+1} on blending
         # steps; grad_sparse, grad_sparse_weight (x'_t recomputed from the same loads), the
         # initial-centre and pre-blend terms of grad_x; grad_affinity = E_n q_n with
-        # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1}; states slot t S_t.
+        # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1} for t < T-1 and
+        # grad_out dL/dS_T; states slot t S_t.
         tid = wp.tid()
         P = H * W
         b, rem, r, col = pixel_of(tid, H, W)
@@ -289,7 +291,11 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             for t in range(T):
                 blend_t = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 base = ((t * B + b) * C + ch) * P
-                g = hist[base + rem]
+                g = zero
+                if t + 1 == T:  # uniform across threads: no divergence
+                    g = grad_out[xi]
+                else:
+                    g = hist[base + rem]
                 h = wp.where(blend_t, (one - w_s) * g, g)
                 y = wp.where(current != 0, states[base + rem], xv)
                 gc += h * y
