@@ -103,6 +103,9 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
     rowptr, ent = _csr(L, offset, B, H, W, dilation)
     a_aff, a_off, a_ga, a_go = L.arr(affinity), L.arr(offset), L.arr(ga), L.arr(go)
     a_rowptr, a_ent, a_states = L.arr(rowptr), L.arr(ent), L.arr(states)
+    weights = torch.empty(ent.shape, dtype=x.dtype, device=x.device)
+    a_w = L.arr(weights)
+    L.launch("entry_weights", B * H * W, a_rowptr, a_ent, a_aff, a_off, a_w, H, W, dilation)
     gS = torch.empty_like(x)
     a_gS = L.arr(gS)
     g = grad_out
@@ -115,7 +118,7 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
         h = g.contiguous()
         a_h = L.arr(h)
         L.launch("param_grad", B * H * W, a_states, t * n, a_h, a_aff, a_off, a_ga, a_go, B, C, H, W, dilation)
-        L.launch("gather_grad", B * H * W, a_h, a_rowptr, a_ent, a_aff, a_off, a_gS, B, C, H, W, dilation)
+        L.launch("gather_grad", B * H * W, a_h, a_rowptr, a_ent, a_w, a_gS, B, C, H, W)
         if before:  # S_t = blend(x_t), x_t = y_{t-1} (or x)
             xt = x if t == 0 else states[1, t - 1]
             gs += sparse_weight * gS

@@ -6,7 +6,8 @@ atomics on floats, the backward first builds the transpose of the sampling patte
 list (per target pixel, the samples that read it, in a fixed order): the offsets do not change
 from step to step, so the list is built once per call and every step is then a gather.
 
-Entry codes: e = ((b*P + pixel) * kk + pos) * 4 + corner, corners 00, 01, 10, 11 (row, column).
+Entry codes: e = ((b*P + pixel) * kk + pos) * 4 + corner, corners 00, 01, 10, 11 (row, column);
+after sorting, `entry_weights` replaces each code by its source pixel and stores its weight.
 Arrays are flat 1-D views of contiguous tensors, indexed with 32-bit offsets; states live in one
 (2, T, B, C, H, W) buffer ([0][t] = S_t, the input of step t; [1][t] = y_t, its output).
 """
@@ -172,10 +173,33 @@ def kernels(dtype, k: int) -> dict:
                     root = end  # done
 
     @KERNEL
-    def gather_grad(h: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32),
-                    aff: wp.array(dtype=dtype), off: wp.array(dtype=dtype), gS: wp.array(dtype=dtype), B: int, C: int,
-                    H: int, W: int, d: int):
-        # dL/dS(j) = sum over the samples e that read j of a(e) * corner weight(e) * h(source(e)).
+    def entry_weights(rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32), aff: wp.array(dtype=dtype),
+                      off: wp.array(dtype=dtype), w: wp.array(dtype=dtype), H: int, W: int, d: int):
+        # Once per backward (the offsets and affinities are the same at every step): each
+        # sorted entry's code becomes its source pixel (within the image) and w its weight
+        # a_pos(source) * corner weight, so that a step reads two sequential arrays and one
+        # gathered plane instead of recomputing four dependent loads per entry.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        for slot in range(rowptr[tid], rowptr[tid + 1]):
+            e = ent[slot]
+            c = e % 4
+            sp = e // 4  # (b*P + pixel) * kk + pos
+            pos = sp % kk
+            src = sp // kk - b * P
+            r = src // W
+            col = src - r * W
+            _y0, _x0, ly, lx = sample_cell(off, b, src, r, col, pos, P, d)
+            wy, wx = corner_weights(c, ly, lx)
+            w[slot] = aff[(b * kk + pos) * P + src] * wy * wx
+            ent[slot] = src
+
+    @KERNEL
+    def gather_grad(h: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32),
+                    w: wp.array(dtype=dtype), gS: wp.array(dtype=dtype), B: int, C: int, H: int, W: int):
+        # dL/dS(j) = sum over the samples e that read j of w(e) * h(source(e)), in the sorted
+        # order of the entries (deterministic).
         tid = wp.tid()
         P = H * W
         b = tid // P
@@ -183,19 +207,11 @@ def kernels(dtype, k: int) -> dict:
         lo = rowptr[tid]
         hi = rowptr[tid + 1]
         for ch in range(C):
+            plane = (b * C + ch) * P
             total = dtype(0.0)
             for slot in range(lo, hi):
-                e = ent[slot]
-                c = e % 4
-                sp = e // 4  # (b*P + pixel) * kk + pos
-                pos = sp % kk
-                src = sp // kk - b * P
-                r = src // W
-                col = src - r * W
-                _y0, _x0, ly, lx = sample_cell(off, b, src, r, col, pos, P, d)
-                wy, wx = corner_weights(c, ly, lx)
-                total += aff[(b * kk + pos) * P + src] * wy * wx * h[(b * C + ch) * P + src]
-            gS[(b * C + ch) * P + j] = total
+                total += w[slot] * h[plane + src[slot]]
+            gS[plane + j] = total
 
     return {"step": step, "param_grad": param_grad, "list_targets": list_targets, "sort_rows": sort_rows,
-            "gather_grad": gather_grad}
+            "entry_weights": entry_weights, "gather_grad": gather_grad}
