@@ -10,7 +10,7 @@ registers at 65536 / (threads x blocks)) each run in a fresh process with its ow
 cache, so that no compiled module is shared between variants.
 
 Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,128x8,512x2,256x8,256x2]
-        [--compiled]  (also torch.compile of the reference, full resolution only: one compile)
+        [--compiled]  (also torch.compile of the reference at each scale: four compiles)
 """
 from __future__ import annotations
 
@@ -120,12 +120,17 @@ def main() -> int:
     if args.child:
         child(args.child)
         return 0
+    variants = [s for s in args.variants.split(",") if s]
+    for v in variants:
+        parts = v.split("x")
+        if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+            ap.error(f"--variants: {v!r} is not THREADSxBLOCKS (e.g. 256x4)")
     import torch
 
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; SSPN scales, B=1 fp32, {STEPS} steps x {REPS} "
           f"per graph; device-to-device copy {copy_GBps():.0f} GB/s")
     table = {}
-    for v in [s for s in args.variants.split(",") if s]:
+    for v in variants:
         env = dict(os.environ, PYTHONPATH=f"{ROOT}:{os.environ.get('PYTHONPATH', '')}")
         res = subprocess.run([sys.executable, __file__, "--child", v], capture_output=True, text=True, env=env)
         line = next((ln for ln in res.stdout.splitlines() if ln.startswith("ROWS")), None)
@@ -137,7 +142,10 @@ def main() -> int:
         from sspn_ops import reference
 
         fn = torch.compile(reference.dilated_propagate, fullgraph=True, dynamic=False)
-        table["compiled"] = measure(fn)
+        try:
+            table["compiled"] = measure(fn)
+        except Exception as exc:  # report it and keep the warp rows
+            print(f"compiled: failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
     print(f"{'impl':14s}" + "".join(f"{f'{W}x{H} d{d}':>22s}" for H, W, d in LEVELS) + f"{'sum of 32 steps':>18s}")
     for name, rows in table.items():
         cells = "".join(f"{r['us_per_step']:8.2f} us {r['GBps']:6.0f} GB/s" for r in rows)

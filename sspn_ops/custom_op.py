@@ -7,8 +7,10 @@ the two implementations:
     forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations,
             center, padding, inject, save_states) -> (out (B,C,H,W), states (iterations,B,C,H,W) or (0,))
     backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, ...,
-             inject) -> (grad_x, grad_affinity, grad_confidence, grad_sparse, grad_sparse_weight),
-             absent inputs' gradients as empty (0,) tensors.
+             inject, sparse_grads) -> (grad_x, grad_affinity, grad_confidence, grad_sparse,
+             grad_sparse_weight), absent inputs' gradients as empty (0,) tensors, and the two
+             sparse gradients empty too when sparse_grads is False (autograd passes whether
+             sparse or sparse_weight requires grad).
 """
 from __future__ import annotations
 

@@ -27,8 +27,16 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
     overlap for any size, not only exact divisors (adaptive pooling would count a sample on a
     cell boundary twice).
     """
+    if sparse.dim() != 4:
+        raise ValueError(f"sparse must be 4-D (B,C,H,W), got shape {tuple(sparse.shape)}")
     B, C, H, W = sparse.shape
+    if tuple(weight.shape) != (B, 1, H, W):
+        raise ValueError(f"weight must have shape {(B, 1, H, W)} (sparse's, one channel), got {tuple(weight.shape)}")
+    if len(size) != 2:
+        raise ValueError(f"size must be (h, w), got {size!r}")
     h, w = size
+    check_int("size[0]", h, 1)
+    check_int("size[1]", w, 1)
     valid = (weight > 0).to(sparse.dtype)
     # One stack, one reduction: the valid count, the valid values, the valid weights.
     stack = torch.cat([valid, sparse * valid, weight * valid], dim=1)
@@ -45,7 +53,7 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
         sums = flat.new_zeros(B, C + 2, h * w).scatter_add(2, cell.expand_as(flat), flat).reshape(B, C + 2, h, w)
     count = sums[:, :1]
     safe = torch.where(count > 0, count, torch.ones_like(count))
-    return sums[:, 1:1 + C] / safe, sums[:, 1 + C:] / safe
+    return (sums[:, 1:1 + C] / safe).to(sparse.dtype), (sums[:, 1 + C:] / safe).to(weight.dtype)
 
 
 def default_dilations(scales: int, coarsest: int = 2) -> list[int]:

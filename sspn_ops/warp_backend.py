@@ -63,13 +63,21 @@ class _Launcher:
         self.first = key not in _FIRST_CALL
         self.key, self.t0 = key, t0
         self.dummy = _dummy(like)
+        self.alive: list[Tensor] = []
 
     def arr(self, t: Optional[Tensor]):
         """A flat Warp view of a contiguous tensor (the kernels index with 32-bit offsets);
         int32 tensors become int32 arrays, the others the launcher's float type."""
         flat = (self.dummy if t is None else t).view(-1)
         dtype = self.wp.int32 if flat.dtype == torch.int32 else self.dtype
-        return self.wp.from_torch(flat, dtype=dtype, requires_grad=False, return_ctype=True)
+        desc = self.wp.from_torch(flat, dtype=dtype, requires_grad=False, return_ctype=True)
+        # The descriptor would hold the tensor (its _ref) for as long as the cached recorded
+        # launch keeps it as a parameter, i.e. until the next call at that shape: every
+        # buffer of a call would outlive it. The launcher (one per call) holds it instead;
+        # freeing it afterwards is safe as for any torch op (reuse is stream-ordered).
+        self.alive.append(flat)
+        desc._ref = None
+        return desc
 
     def launch(self, name: str, dims, *args) -> None:
         if dims == 0:
@@ -211,9 +219,10 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     has_conf, has_sparse = int(confidence is not None), int(sparse is not None)
     dims = B * H * W
     K = affinity.shape[1]
-    # hist[t] = dL/dS_{t+1} for t < T-1 (dL/dS_T is grad_out itself, read in place: one plane
-    # per step less at the peak than a copy); the sweep fills it from the last step down, and
-    # step 0 writes dL/dS_0 into grad_x.
+    # hist[t] = dL/dS_{t+1} for t < T-1; dL/dS_T is grad_out itself, read in place (one
+    # (B,C,H,W) plane per call less at the peak than a copy, unless grad_out was not contiguous
+    # and _contiguous copied it). The sweep fills hist from the last step down, and step 0
+    # writes dL/dS_0 into grad_x.
     hist4 = L.arr(x.new_empty((T - 1, B, C, H, W)) if T > 1 else None)
     a_go = L.arr(grad_out)
     wcp = x.new_empty((B, 1, H, W))

@@ -114,6 +114,21 @@ def test_warp_matches_reference_on_a_large_and_an_odd_image(shape):
         torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
 
 
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("case", [c for c in OPTION_CASES if c.sparse][::9], ids=lambda c: c.id)
+def test_warp_gradients_when_sparse_inputs_need_none(case):
+    """The training case: sparse depth is data, so the backward skips its gradients."""
+    inputs = make_inputs(case, device="cuda", requires_grad=True)
+    for name in ("sparse", "sparse_weight"):
+        inputs[name] = inputs[name].detach()
+    wrt = [t for t in tensors(inputs) if t.requires_grad]
+    g = torch.randn_like(inputs["x"])
+    got = torch.autograd.grad(call(dilated_propagate, inputs, case, backend="warp"), wrt, g)
+    want = torch.autograd.grad(call(reference.dilated_propagate, inputs, case), wrt, g, allow_unused=True)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
+
+
 def _deformable_inputs(B=2, C=2, H=37, W=29, k=3, device="cuda", dtype=torch.float64, seed=0):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(B, C, H, W, generator=g, dtype=dtype)

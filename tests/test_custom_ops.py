@@ -95,3 +95,58 @@ def test_torch_compile_inductor_matches_eager():
 
     args = tuple(tensors(inputs))
     torch.testing.assert_close(torch.compile(f, fullgraph=True)(*args), f(*args))
+
+
+class _BackwardCalls(torch.utils._python_dispatch.TorchDispatchMode):
+    """Records the sparse_grads argument of every dilated_propagate backward op call."""
+
+    def __init__(self):
+        super().__init__()
+        self.sparse_grads = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.name().startswith("sspn_ops::dilated_propagate_") and func.name().endswith("_backward"):
+            self.sparse_grads.append(args[-1])
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("iterations", [1, 3])
+@pytest.mark.parametrize("needs", [(False, False), (True, False), (False, True), (True, True)],
+                         ids=["neither", "sparse", "weight", "both"])
+def test_backward_asks_for_sparse_gradients_only_when_needed(backend, iterations, needs):
+    case = Case(batch=2, channels=2, height=9, width=8, iterations=iterations, sparse=True)
+    inputs = make_inputs(case, requires_grad=True)
+    for name, need in zip(("sparse", "sparse_weight"), needs):
+        inputs[name] = inputs[name].detach().requires_grad_(need)
+    out = call(dilated_propagate, inputs, case, backend=backend)
+    wrt = [t for t in tensors(inputs) if t.requires_grad]
+    with _BackwardCalls() as calls:
+        got = torch.autograd.grad(out.sum(), wrt)
+    assert calls.sparse_grads == [any(needs)]
+    ref = call(reference.dilated_propagate, inputs, case)
+    for g, r in zip(got, torch.autograd.grad(ref.sum(), wrt, allow_unused=True)):
+        torch.testing.assert_close(g, torch.zeros_like(g) if r is None else r, rtol=0, atol=1e-9)
+
+
+@pytest.mark.skipif("warp" not in BACKENDS, reason="warp-lang not installed")
+def test_warp_calls_keep_no_buffer_alive():
+    """Recorded launches are cached per shape; they must not hold the last call's tensors
+    (outputs, saved states, gradient history) after it returns."""
+    import gc
+    import weakref
+
+    from sspn_ops import deformable_propagate
+
+    x = torch.rand(1, 2, 12, 10, requires_grad=True)
+    aff = torch.softmax(torch.randn(1, 8, 12, 10), 1).requires_grad_()
+    out = dilated_propagate(x, aff, kernel_size=3, iterations=4, backend="warp")
+    grads = torch.autograd.grad(out.sum(), (x, aff))
+    d_aff = torch.softmax(torch.randn(1, 9, 12, 10), 1).requires_grad_()
+    off = torch.randn(1, 18, 12, 10, requires_grad=True)
+    d_out = deformable_propagate(x, d_aff, off, iterations=3, backend="warp")
+    d_grads = torch.autograd.grad(d_out.sum(), (x, d_aff, off))
+    refs = [weakref.ref(t) for t in (out, *grads, d_out, *d_grads)]
+    del out, grads, d_out, d_grads
+    gc.collect()
+    assert [r() is None for r in refs] == [True] * len(refs)

@@ -113,3 +113,15 @@ def test_modules():
         DilatedPropagation(padding="edge")
     with pytest.raises(ValueError, match="kernel_size must be odd"):
         DilatedPropagation(kernel_size=2)
+
+
+def test_pool_sparse_bad_input_and_dtypes():
+    sparse, mask = torch.rand(1, 2, 8, 8, dtype=torch.float16), (torch.rand(1, 1, 8, 8) > 0.5).float()
+    pooled, weight = pool_sparse(sparse, mask, (2, 4))
+    assert pooled.dtype == torch.float16 and weight.dtype == torch.float32
+    with pytest.raises(ValueError, match=r"size\[0\] must be >= 1, got 0"):
+        pool_sparse(sparse, mask, (0, 4))
+    with pytest.raises(ValueError, match=r"size must be \(h, w\), got \(2,\)"):
+        pool_sparse(sparse, mask, (2,))
+    with pytest.raises(ValueError, match=r"weight must have shape \(1, 1, 8, 8\).*got \(1, 2, 8, 8\)"):
+        pool_sparse(sparse, mask.expand(1, 2, 8, 8), (2, 4))
