@@ -148,6 +148,27 @@ def precision_name(tf32):
     return "TF32" if tf32 else "fp32"
 
 
+def profile_model(name, args, device, tf32, machine):
+    """Prints where one model's eager inference spends its time (ops grouped by name)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model = build_model(name).to(device).eval()
+    rgb, sparse, mask, _ = inputs(args.batch, args.height, args.width, device)
+    with torch.no_grad():
+        for _ in range(3):
+            model(rgb, sparse, mask)
+        sync(device)
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+        with profile(activities=acts) as prof:
+            for _ in range(5):
+                model(rgb, sparse, mask)
+            sync(device)
+    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(f"{name}, {args.width}x{args.height} B={args.batch} eager {precision_name(tf32)}, 5 calls, on {machine}")
+    print(prof.key_averages().table(sort_by=key, row_limit=20, max_name_column_width=60), flush=True)
+    del model
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -172,6 +193,9 @@ def main() -> int:
     p.add_argument("--train-width", type=int, default=608)
     p.add_argument("--amp", choices=("off", "bf16", "fp16"), default="off", help="autocast for the training throughput")
     p.add_argument("--json", help="also write the results here")
+    p.add_argument("--profile", action="store_true",
+                   help="instead of timing: torch.profiler of 5 eager inference calls per model with our ops, "
+                        "the 20 ops that take the most device time (where SSPN and CSPN differ)")
     args = p.parse_args()
     if args.configs is None:
         args.configs = [f"{'graph' if args.graph else 'eager'}-{'tf32' if args.tf32 else 'fp32'}"]
@@ -186,6 +210,13 @@ def main() -> int:
     models = [m for m in args.models.split(",") if m]
     ops = [o for o in args.ops.split(",") if o]
     machine = machine_description(device)
+    if args.profile:
+        tf32 = args.configs[0].endswith("-tf32") and device.type == "cuda"
+        if device.type == "cuda":
+            set_tf32(tf32)
+        for name in models:
+            profile_model(name, args, device, tf32, machine)
+        return 0
     tables = []
     for config in args.configs:
         mode, precision = config.split("-")
