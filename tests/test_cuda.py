@@ -161,6 +161,23 @@ def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, in
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_deformable_warp_half_precision_on_cuda(dtype):
+    from sspn_ops import deformable_propagate
+
+    x, aff, off, sparse, sw = _deformable_inputs()
+    kw = dict(iterations=3, sparse=sparse, sparse_weight=sw)
+    exact = deformable_propagate(x, aff, off, backend="reference", **kw)
+    half = [t.to(dtype).requires_grad_() for t in (x, aff, off)]
+    kw_half = dict(iterations=3, sparse=sparse.to(dtype), sparse_weight=sw.to(dtype))
+    out = deformable_propagate(*half, backend="warp", **kw_half)
+    same = deformable_propagate(*[t.detach() for t in half], backend="reference", **kw_half)
+    assert out.dtype == dtype
+    assert (out.double() - exact).abs().max() <= (same.double() - exact).abs().max() + torch.finfo(dtype).eps
+    assert all(g.dtype == dtype and torch.isfinite(g).all() for g in torch.autograd.grad(out.float().sum(), half))
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 @pytest.mark.parametrize("k,d", [(3, 1), (3, 2), (5, 1)])
 def test_deformable_step_equals_torchvision_deform_conv2d(k, d):
     torchvision = pytest.importorskip("torchvision")

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from propagate_cases import bilinear_dcn as _bilinear_dcn
-from sspn_ops import deformable_propagate, dilated_propagate
+from sspn_ops import deformable_propagate, dilated_propagate, reference
 
 
 def _loop(x, aff, off, k, d, steps, sparse=None, sw=None, inject="before"):
@@ -143,3 +143,21 @@ def test_opcheck(backend):
     for save in (False, True):
         args = (x.float(), aff.float(), off.float(), sparse.float(), sw.float(), 3, 1, 2, "before", save)
         torch.library.opcheck(getattr(torch.ops.sspn_ops, f"deformable_propagate_{backend}").default, args)
+
+
+@pytest.mark.parametrize("backend", FAST)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_is_computed_in_float32(backend, dtype):
+    """fp16/bf16 in and out, float32 inside: no further from the exact (float64) result than
+    the reference running in that dtype, and gradients of the input dtype."""
+    x, aff, off, sparse, sw = _inputs(3)
+    kw = dict(iterations=3, sparse=sparse, sparse_weight=sw)
+    exact = reference.deformable_propagate(x, aff, off, **kw)
+    half = [t.to(dtype).requires_grad_() for t in (x, aff, off)]
+    kw_half = dict(iterations=3, sparse=sparse.to(dtype), sparse_weight=sw.to(dtype))
+    out = deformable_propagate(*half, backend=backend, **kw_half)
+    same = reference.deformable_propagate(*[t.detach() for t in half], **kw_half)
+    assert out.dtype == dtype
+    assert (out.double() - exact).abs().max() <= (same.double() - exact).abs().max() + torch.finfo(dtype).eps
+    grads = torch.autograd.grad(out.float().sum(), half)
+    assert all(g.dtype == dtype and torch.isfinite(g).all() for g in grads)
