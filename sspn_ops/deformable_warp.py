@@ -106,27 +106,30 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
     weights = torch.empty(ent.shape, dtype=x.dtype, device=x.device)
     a_w = L.arr(weights)
     L.launch("entry_weights", B * H * W, a_rowptr, a_ent, a_aff, a_off, a_w, H, W, dilation)
-    gS = torch.empty_like(x)
-    a_gS = L.arr(gS)
-    g = grad_out
+    # The gradient flows through two work planes in turn (a step's gather reads one and writes
+    # the other); the last step writes grad_x. The blends' gradients are fused into
+    # gather_grad (before) or one blend_grad pass (after): no torch ops per step.
+    work = x.new_empty((2, *x.shape)) if T > 1 or after else None
+    slots = [L.arr(work[0]), L.arr(work[1])] if work is not None else None
+    gx = torch.empty_like(x)
+    a_gx, a_x = L.arr(gx), L.arr(x)
+    a_s, a_sw, a_gs, a_gsw = L.arr(sparse), L.arr(sparse_weight), L.arr(gs), L.arr(gsw)
+    P = B * H * W
+    g, g_slot = L.arr(grad_out), None  # the gradient with respect to y_t, and which work plane holds it
     for t in range(T - 1, -1, -1):
-        y = states[1, t]
         if after:  # through the blend after step t
-            gsw += ((sparse - y) * g).sum(1, keepdim=True)
-            gs += sparse_weight * g
-            g = (1 - sparse_weight) * g
-        h = g.contiguous()
-        a_h = L.arr(h)
-        L.launch("param_grad", B * H * W, a_states, t * n, a_h, a_aff, a_off, a_ga, a_go, B, C, H, W, dilation)
-        L.launch("gather_grad", B * H * W, a_h, a_rowptr, a_ent, a_w, a_gS, B, C, H, W)
-        if before:  # S_t = blend(x_t), x_t = y_{t-1} (or x)
-            xt = x if t == 0 else states[1, t - 1]
-            gs += sparse_weight * gS
-            gsw += ((sparse - xt) * gS).sum(1, keepdim=True)
-            g = (1 - sparse_weight) * gS
-        else:
-            g = gS.clone()
-    return g, ga, go, or_empty(gs, x), or_empty(gsw, x)
+            out_slot = 0 if g_slot != 0 else 1
+            L.launch("blend_grad", P, g, a_states, (T + t) * n, a_s, a_sw, slots[out_slot], a_gs, a_gsw, C, H, W)
+            g, g_slot = slots[out_slot], out_slot
+        L.launch("param_grad", P, a_states, t * n, g, a_aff, a_off, a_ga, a_go, B, C, H, W, dilation)
+        out_slot = 0 if g_slot != 0 else 1
+        dst = a_gx if t == 0 else slots[out_slot]
+        # S_t = blend(x_t) before the step, x_t = y_{t-1} (or x at t = 0)
+        a_xt, xt_base = (a_x, 0) if t == 0 else (a_states, (T + t - 1) * n)
+        L.launch("gather_grad", P, g, a_rowptr, a_ent, a_w, dst, int(before), a_xt, xt_base, a_s, a_sw, a_gs, a_gsw,
+                 B, C, H, W)
+        g, g_slot = dst, out_slot
+    return gx, ga, go, or_empty(gs, x), or_empty(gsw, x)
 
 
 OPS = register_deformable_ops("warp", _forward, _backward)

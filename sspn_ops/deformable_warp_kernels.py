@@ -197,21 +197,58 @@ def kernels(dtype, k: int) -> dict:
 
     @KERNEL
     def gather_grad(h: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32),
-                    w: wp.array(dtype=dtype), gS: wp.array(dtype=dtype), B: int, C: int, H: int, W: int):
+                    w: wp.array(dtype=dtype), g_out: wp.array(dtype=dtype), before: int, xt: wp.array(dtype=dtype),
+                    xt_base: int, sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
+                    grad_sparse: wp.array(dtype=dtype), grad_sw: wp.array(dtype=dtype), B: int, C: int, H: int,
+                    W: int):
         # dL/dS(j) = sum over the samples e that read j of w(e) * h(source(e)), in the sorted
-        # order of the entries (deterministic).
+        # order of the entries (deterministic). With before (the step's input was
+        # S = sw*sparse + (1-sw)*x_t) the blend's gradient in the same pass, each thread owning
+        # its pixel: g_out = (1-sw) dL/dS, grad_sparse += sw dL/dS,
+        # grad_sw += sum_c (sparse - x_t) dL/dS; otherwise g_out = dL/dS.
         tid = wp.tid()
         P = H * W
         b = tid // P
         j = tid - b * P
         lo = rowptr[tid]
         hi = rowptr[tid + 1]
+        s = dtype(0.0)
+        if before != 0:
+            s = sw[tid]
+        acc = dtype(0.0)
         for ch in range(C):
             plane = (b * C + ch) * P
             total = dtype(0.0)
             for slot in range(lo, hi):
                 total += w[slot] * h[plane + src[slot]]
-            gS[plane + j] = total
+            i = plane + j
+            if before != 0:
+                grad_sparse[i] = grad_sparse[i] + s * total
+                acc += (sparse[i] - xt[xt_base + i]) * total
+                total = (dtype(1.0) - s) * total
+            g_out[i] = total
+        if before != 0:
+            grad_sw[tid] = grad_sw[tid] + acc
+
+    @KERNEL
+    def blend_grad(g: wp.array(dtype=dtype), y: wp.array(dtype=dtype), y_base: int, sparse: wp.array(dtype=dtype),
+                   sw: wp.array(dtype=dtype), g_out: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
+                   grad_sw: wp.array(dtype=dtype), C: int, H: int, W: int):
+        # Through the blend after a step, out = sw*sparse + (1-sw)*y, one pass per pixel:
+        # g_out = (1-sw) g, grad_sparse += sw g, grad_sw += sum_c (sparse - y) g.
+        tid = wp.tid()
+        P = H * W
+        b = tid // P
+        j = tid - b * P
+        s = sw[tid]
+        acc = dtype(0.0)
+        for ch in range(C):
+            i = (b * C + ch) * P + j
+            gv = g[i]
+            grad_sparse[i] = grad_sparse[i] + s * gv
+            acc += (sparse[i] - y[y_base + i]) * gv
+            g_out[i] = (dtype(1.0) - s) * gv
+        grad_sw[tid] = grad_sw[tid] + acc
 
     return {"step": step, "param_grad": param_grad, "list_targets": list_targets, "sort_rows": sort_rows,
-            "entry_weights": entry_weights, "gather_grad": gather_grad}
+            "entry_weights": entry_weights, "gather_grad": gather_grad, "blend_grad": blend_grad}
