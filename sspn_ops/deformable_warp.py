@@ -1,10 +1,11 @@
 """The ``warp`` backend of ``deformable_propagate``: deformable_warp_kernels.py as custom ops.
 
 Launched on torch's current stream, buffers allocated by torch, no host synchronisation, on
-CUDA and on Warp's CPU device (serial; for tests). Blends between steps are single torch
-``lerp`` kernels. The backward is deterministic: the scatter of the state gradient to bilinear
-corners is computed as a gather over a per-call CSR list of the samples that read each pixel,
-sorted by sample (see deformable_warp_kernels.py).
+CUDA and on Warp's CPU device (serial; for tests). Blends between forward steps are single
+torch ``lerp`` kernels. The backward is deterministic: the scatter of the state gradient to
+bilinear corners is computed as a gather over a per-call CSR list of the samples that read each
+pixel, sorted by sample, with each entry's weight computed once per call; the blends'
+gradients are fused into the step kernels (see deformable_warp_kernels.py).
 """
 from __future__ import annotations
 
