@@ -31,7 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops import deformable_propagate, reference  # noqa: E402
-from sspn_ops.bench import captured  # noqa: E402
+from sspn_ops.bench import captured, cuda_event_times  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.
@@ -80,17 +80,7 @@ def implementation(name):
 
 
 def timed(fn, repeat, warmup=2):
-    for _ in range(warmup):
-        fn()
-    torch.cuda.synchronize()
-    times = []
-    for _ in range(repeat):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        fn()
-        b.record()
-        b.synchronize()
-        times.append(a.elapsed_time(b))
+    times = cuda_event_times(fn, repeat, warmup)
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()
     fn()

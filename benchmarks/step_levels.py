@@ -43,26 +43,13 @@ def graph_ms(fn, device) -> float:
     """Median ms of one replay of a graph holding REPS calls of `fn`."""
     import statistics
 
-    import torch
-
-    from sspn_ops.bench import captured
+    from sspn_ops.bench import captured, cuda_event_times
 
     def many():
         for _ in range(REPS):
             fn()
 
-    replay = captured(many, device)
-    for _ in range(3):
-        replay()
-    times = []
-    for _ in range(20):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        replay()
-        b.record()
-        b.synchronize()
-        times.append(a.elapsed_time(b))
-    return statistics.median(times)
+    return statistics.median(cuda_event_times(captured(many, device), repeat=20))
 
 
 def measure(prop) -> list[dict]:

@@ -81,6 +81,23 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def cuda_event_times(fn: Callable[[], None], repeat: int, warmup: int = 3) -> list[float]:
+    """Milliseconds of GPU time of each of `repeat` calls of `fn` after `warmup`, from CUDA
+    events around each call on torch's current stream (no host time between calls counted)."""
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    times = []
+    for _ in range(repeat):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        fn()
+        b.record()
+        b.synchronize()
+        times.append(a.elapsed_time(b))
+    return times
+
+
 def captured(once: Callable[[], None], device: torch.device) -> Callable[[], None]:
     """`once` captured into a CUDA graph (after two warm-up runs on a side stream); replays it."""
     stream = torch.cuda.Stream(device)
