@@ -15,8 +15,12 @@ peak memory, and the first call in seconds: for ``compiled`` that is torch.compi
 time, which for 18 steps forward+backward can take minutes; for ``warp+graph`` the capture.
 An implementation that fails prints its row with the reason and the run goes on.
 
+``--launch 256x2`` builds the warp kernels with another launch shape (threads per block x
+minimum resident blocks per multiprocessor; shipped 256x4, i.e. at most 64 registers, where the
+forward step spills 120 bytes), in a Warp kernel cache of its own: run once per shape.
+
 Run on the GPU machine:
-    python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph]
+    python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph] [--launch 256x2]
 """
 from __future__ import annotations
 
@@ -126,6 +130,24 @@ def parse_impls(text):
     return [n for n in IMPLS if n in names]  # baselines first whatever order was given
 
 
+def set_launch_shape(ap, text):
+    """Rebuilds the deformable kernels' decorator for another launch shape, before any kernel is
+    built, with a kernel cache of its own so that no module compiled for another shape is used."""
+    parts = text.split("x")
+    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        ap.error(f"--launch: {text!r} is not THREADSxBLOCKS (e.g. 256x2)")
+    import warp as wp
+
+    from sspn_ops import deformable_warp_kernels as dk
+
+    block, blocks = int(parts[0]), int(parts[1])
+    wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_deformable_{text}"
+    dk.BLOCK = block
+    dk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **dk._OPTIONS)
+    dk.kernels.cache_clear()
+    print(f"warp kernels built with {block} threads x {blocks} blocks per multiprocessor", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description="NLSPN-style deformable propagation (18 steps, 960x640) on the GPU: "
                                              "torchvision vs our reference, compiled and warp backend")
@@ -133,9 +155,12 @@ def main():
     ap.add_argument("--steps", type=int, default=18)
     ap.add_argument("--impls", type=parse_impls, default=list(IMPLS),
                     help=f"comma list of implementations to time (default all: {','.join(IMPLS)})")
+    ap.add_argument("--launch", help="THREADSxBLOCKS launch shape of the warp kernels (default: the shipped one)")
     args = ap.parse_args()
     if not torch.cuda.is_available():
         ap.error("needs a CUDA device (torch.cuda.is_available() is False)")
+    if args.launch:
+        set_launch_shape(ap, args.launch)
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; NLSPN-style {args.steps} steps, k=3, "
           f"B=1 960x640 fp32, median of {args.repeat}", flush=True)
     # Exactness: our step against torchvision's, one step at a time, so that drift over the 18
