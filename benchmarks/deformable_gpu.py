@@ -35,7 +35,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops import deformable_propagate, reference  # noqa: E402
-from sspn_ops.bench import captured, cuda_event_times  # noqa: E402
+from sspn_ops.bench import captured, cuda_event_times, one_line  # noqa: E402
+from sspn_ops.cli import csv_choices  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.
@@ -116,17 +117,8 @@ def measure(name, mode, args):
     return ms, mib, first
 
 
-def one_line(exc):
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
-
-
 def parse_impls(text):
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in IMPLS]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"{text!r}: unknown {', '.join(unknown) or '(empty)'}; "
-                                         f"choose from {','.join(IMPLS)}")
+    names = csv_choices(IMPLS, "implementation")(text)
     return [n for n in IMPLS if n in names]  # baselines first whatever order was given
 
 

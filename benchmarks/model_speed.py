@@ -22,14 +22,14 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sspn_ops.bench import captured, machine_description  # noqa: E402
+from sspn_ops.bench import captured, machine_description, one_line, sync, wall_times  # noqa: E402
+from sspn_ops.cli import csv_choices  # noqa: E402
 from sspn_ops.memory import peak_memory  # noqa: E402
 from sspn_ops.models import MODELS, build_model  # noqa: E402
 from sspn_ops.training import train_step  # noqa: E402
@@ -48,27 +48,9 @@ def inputs(B, H, W, device, points=800, seed=0):
     return [t.to(device) for t in (rgb, gt * mask, mask, gt)]
 
 
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def time_call(fn, device, warmup, repeat):
-    for _ in range(warmup):
-        fn()
-    sync(device)
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def one_line(exc):
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+    """Median seconds of one call (wall time, device synchronised)."""
+    return statistics.median(wall_times(fn, device, repeat, warmup)) / 1000
 
 
 def inference(name, backend, args, device, graph=False):
@@ -132,12 +114,7 @@ def training(name, args, device):
 
 
 def parse_configs(text):
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    unknown = [c for c in names if c not in CONFIGS]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"{text!r}: unknown {', '.join(unknown) or '(empty)'}; "
-                                         f"choose from {','.join(CONFIGS)}")
-    return list(dict.fromkeys(names))
+    return list(dict.fromkeys(csv_choices(CONFIGS, "configuration")(text)))
 
 
 def set_tf32(on):

@@ -9,16 +9,12 @@ import pytest
 import torch
 
 from model_speed import inputs
+from sspn_ops.bench import sync
 from sspn_ops.memory import peak_memory
 from sspn_ops.models import MODELS, build_model
 from sspn_ops.training import train_step
 
 OPS = {"fused": None, "reference": "reference"}
-
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 @pytest.mark.parametrize("ops", list(OPS))
@@ -31,7 +27,7 @@ def test_inference(benchmark, bench_config, name, ops):
     def once():
         with torch.no_grad():
             model(rgb, sparse, mask)
-        _sync(device)
+        sync(device)
 
     once()
     with peak_memory(device) as mem:
@@ -53,7 +49,7 @@ def test_training_step(benchmark, bench_config, name):
 
     def step():
         train_step(model, opt, scaler, rgb, sparse, mask, gt)
-        _sync(device)
+        sync(device)
 
     step()
     benchmark.extra_info.update({"model": name, "batch": 6})

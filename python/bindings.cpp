@@ -99,16 +99,21 @@ using OptArray = std::optional<py::array>;
 
 bool given(const OptArray& a) { return a.has_value() && !a->is_none(); }
 
+// Whether the call has sparse input; both halves of the pair or neither.
+bool sparse_given(const OptArray& sparse, const OptArray& sparse_weight) {
+  if (given(sparse) != given(sparse_weight))
+    throw py::value_error("sparse and sparse_weight must be given together");
+  return given(sparse);
+}
+
 template <typename T>
 void forward(const py::array& x, const py::array& affinity, const OptArray& confidence,
              const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
              const OptArray& states, int kernel_size, int dilation, int iterations,
              const std::string& center, const std::string& padding, const std::string& inject,
              int num_threads) {
-  if (given(sparse) != given(sparse_weight))
-    throw py::value_error("sparse and sparse_weight must be given together");
-  const auto cfg = make_config(x, affinity, given(confidence), given(sparse), kernel_size,
-                               dilation, iterations, center, padding, inject);
+  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight),
+                               kernel_size, dilation, iterations, center, padding, inject);
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   sspn::ForwardBuffers<T> buf;
   buf.x = checked<T>(x, "x", {B, C, H, W}, false, true);
@@ -130,10 +135,8 @@ void backward(const py::array& grad_out, const py::array& x, const py::array& af
               const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
               const std::string& center, const std::string& padding, const std::string& inject,
               int num_threads) {
-  if (given(sparse) != given(sparse_weight))
-    throw py::value_error("sparse and sparse_weight must be given together");
-  const auto cfg = make_config(x, affinity, given(confidence), given(sparse), kernel_size,
-                               dilation, iterations, center, padding, inject);
+  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight),
+                               kernel_size, dilation, iterations, center, padding, inject);
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t K = cfg.affinity_channels;
   sspn::BackwardBuffers<T> buf;
@@ -179,9 +182,8 @@ void deformable_forward(const py::array& x, const py::array& affinity, const py:
                         const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
                         const OptArray& states, int kernel_size, int dilation, int iterations,
                         const std::string& inject, int num_threads) {
-  if (given(sparse) != given(sparse_weight))
-    throw py::value_error("sparse and sparse_weight must be given together");
-  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, given(sparse));
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject,
+                                     sparse_given(sparse, sparse_weight));
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t kk = kernel_size * kernel_size;
   sspn::DeformableForward<T> buf;
@@ -203,9 +205,8 @@ void deformable_backward(const py::array& grad_out, const py::array& x, const py
                          const py::array& grad_offset, const OptArray& grad_sparse,
                          const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
                          const std::string& inject, int num_threads) {
-  if (given(sparse) != given(sparse_weight))
-    throw py::value_error("sparse and sparse_weight must be given together");
-  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, given(sparse));
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject,
+                                     sparse_given(sparse, sparse_weight));
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t kk = kernel_size * kernel_size;
   sspn::DeformableBackward<T> buf;

@@ -76,9 +76,30 @@ def make_runner(workload: Workload, impl: str) -> Callable[[dict], torch.Tensor]
     return torch.compile(run, fullgraph=True) if impl == "compiled" else run
 
 
-def _sync(device: torch.device) -> None:
+def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def wall_times(fn: Callable[[], None], device: torch.device, repeat: int, warmup: int) -> list[float]:
+    """Milliseconds of wall time of each of `repeat` calls of `fn` after `warmup`, the device
+    synchronised after each (host time included: what an eager caller waits)."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one table cell: its type and the first line of its message."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
 def cuda_event_times(fn: Callable[[], None], repeat: int, warmup: int = 3) -> list[float]:
@@ -140,15 +161,7 @@ def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: i
     """Times one implementation of one workload in one mode (medians of `repeat` runs after
     `warmup`); peak memory from one extra run."""
     once = make_step(workload, impl, mode, inputs, device)
-    for _ in range(warmup):
-        once()
-    _sync(device)
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        once()
-        _sync(device)
-        times.append((time.perf_counter() - t0) * 1e3)
+    times = wall_times(once, device, repeat, warmup)
     with peak_memory(device) as mem:
         once()
     return Measurement(workload.name, mode, impl, statistics.median(times), min(times), repeat, mem.mib)

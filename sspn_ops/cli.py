@@ -19,7 +19,8 @@ def _positive(value: str) -> int:
     return v
 
 
-def _csv(choices: Sequence[str], what: str):
+def csv_choices(choices: Sequence[str], what: str):
+    """An argparse type: a comma list of names from `choices` (in the order given)."""
     def parse(value: str) -> list[str]:
         items = [v.strip() for v in value.split(",") if v.strip()]
         bad = [v for v in items if v not in choices]
@@ -44,14 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--width", type=_positive, default=960, help="image width in pixels (default 960)")
     b.add_argument("--batch", type=_positive, default=1, help="batch size (default 1)")
     b.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    b.add_argument("--workloads", type=_csv(tuple(WORKLOADS), "workload"), default=list(WORKLOADS),
+    b.add_argument("--workloads", type=csv_choices(tuple(WORKLOADS), "workload"), default=list(WORKLOADS),
                    help=f"comma-separated, from {', '.join(WORKLOADS)} (default all)")
     impls = tuple(n for n in BACKENDS if n != "reference") + ("reference", "compiled")
     impls = impls + tuple(f"{i}+graph" for i in impls)
-    b.add_argument("--impls", type=_csv(impls, "implementation"), default=None,
+    b.add_argument("--impls", type=csv_choices(impls, "implementation"), default=None,
                    help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, "
                         "compiled; on CUDA also each of them captured whole in a CUDA graph, '+graph')")
-    b.add_argument("--modes", type=_csv(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)")
+    b.add_argument("--modes", type=csv_choices(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)")
     b.add_argument("--no-compile", action="store_true", help="skip torch.compile of the reference (its compilation takes minutes on 2 cores)")
     b.add_argument("--repeat", type=_positive, default=10, help="timed runs per measurement; the median is reported (default 10)")
     b.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
