@@ -4,7 +4,9 @@ sparse blended before each step, forward and forward+backward, in one run:
 - ``torchvision``: the loop NLSPN runs, one ``torchvision.ops.deform_conv2d`` per step (ones
   weight, affinity as the modulation mask, groups=C);
 - ``reference`` and ``compiled``: sspn_ops' pure-PyTorch reference, eager and torch.compile'd;
-- ``warp`` and ``warp+graph``: our backend, called eagerly and replayed as a CUDA graph.
+- ``warp`` and ``warp+graph``: our backend, called eagerly and replayed as a CUDA graph;
+- ``warp-det`` and ``warp-det+graph``: the same under ``torch.use_deterministic_algorithms``
+  (the backward gathers over a CSR transpose instead of scattering with float atomics).
 
 First prints the largest per-step difference of ``warp`` from torchvision (3 steps), then the
 table header, then one row per (mode, implementation) as soon as it is measured, so that a run
@@ -40,7 +42,7 @@ from sspn_ops.cli import csv_choices  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.
-IMPLS = ("torchvision", "reference", "compiled", "warp", "warp+graph")
+IMPLS = ("torchvision", "reference", "compiled", "warp", "warp+graph", "warp-det", "warp-det+graph")
 BASELINES = ("torchvision", "reference", "compiled")
 
 
@@ -79,9 +81,21 @@ def implementation(name):
     if name == "compiled":
         # Each mode's first call compiles: no_grad and autograd are different graphs to dynamo.
         return torch.compile(ref, fullgraph=True)
-    if name in ("warp", "warp+graph"):
+    if name in ("warp", "warp+graph", "warp-det", "warp-det+graph"):  # measure() sets the -det mode
         return lambda x, a, o, **kw: deformable_propagate(x, a, o, backend="warp", inject="before", **kw)
     raise ValueError(f"implementation {name!r} is not one of {', '.join(IMPLS)}")
+
+
+def deterministic(fn):
+    """`fn` run under torch.use_deterministic_algorithms(True), the setting restored after."""
+    def run(*args, **kwargs):
+        before = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(True)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.use_deterministic_algorithms(before)
+    return run
 
 
 def timed(fn, repeat, warmup=2):
@@ -107,6 +121,8 @@ def measure(name, mode, args):
             y = f(x, aff, off, **kw)
             torch.autograd.grad(y.sum(), (aff, off))
 
+    if name.startswith("warp-det"):  # the whole call, backward included (and its graph capture)
+        once = deterministic(once)
     torch.cuda.synchronize()
     t0 = time.perf_counter()
     run = captured(once, torch.device("cuda")) if name.endswith("+graph") else once
@@ -168,7 +184,7 @@ def main():
             s = want
     print(f"largest per-step difference from torchvision: {worst:.2e}", flush=True)
     del x, aff, off, sparse, mask, s, want, got
-    print(f"{'mode':17s} {'impl':12s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} "
+    print(f"{'mode':17s} {'impl':14s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} "
           f"{'peak MiB':>8s} {'1st call s':>10s}", flush=True)
     for mode in MODES:
         base = {}
@@ -176,12 +192,12 @@ def main():
             try:
                 ms, mib, first = measure(name, mode, args)
             except Exception as exc:  # noqa: BLE001 -- one failing implementation must not cost the rest of the table
-                print(f"{mode:17s} {name:12s} failed: {one_line(exc)}", flush=True)
+                print(f"{mode:17s} {name:14s} failed: {one_line(exc)}", flush=True)
                 continue
             if name in BASELINES:
                 base[name] = ms
             r = [f"{base[b] / ms:.1f}x" if b in base else "-" for b in BASELINES]
-            print(f"{mode:17s} {name:12s} {ms:9.3f} {r[0]:>6s} {r[1]:>8s} {r[2]:>11s} {mib:8.0f} {first:10.2f}",
+            print(f"{mode:17s} {name:14s} {ms:9.3f} {r[0]:>6s} {r[1]:>8s} {r[2]:>11s} {mib:8.0f} {first:10.2f}",
                   flush=True)
 
 

@@ -35,7 +35,7 @@ for stage in "$@"; do
       python3 benchmarks/step_levels.py --compiled 2>&1 | tee "$OUT/levels.txt" ;;
     deformable)
       # torch.compile of the 18-step reference takes minutes (forward+backward): its own stage.
-      python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,reference,warp,warp+graph 2>&1 \
+      python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,reference,warp,warp+graph,warp-det,warp-det+graph 2>&1 \
         | tee "$OUT/deformable.txt" ;;
     deformable-compiled)
       python3 benchmarks/deformable_gpu.py --repeat 10 2>&1 | tee "$OUT/deformable_all.txt" ;;

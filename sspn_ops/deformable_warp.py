@@ -2,10 +2,12 @@
 
 Launched on torch's current stream, buffers allocated by torch, no host synchronisation, on
 CUDA and on Warp's CPU device (serial; for tests). Blends between forward steps are single
-torch ``lerp`` kernels. The backward is deterministic: the scatter of the state gradient to
-bilinear corners is computed as a gather over a per-call CSR list of the samples that read each
-pixel, sorted by sample, with each entry's weight computed once per call; the blends'
-gradients are fused into the step kernels (see deformable_warp_kernels.py).
+torch ``lerp`` kernels. The backward scatters the state gradient to the bilinear corners with
+float atomics, in the pass that computes the affinity and offset gradients; under
+``torch.use_deterministic_algorithms(True)`` it is instead a gather over a per-call CSR list of
+the samples that read each pixel, sorted by sample, with each entry's weight computed once per
+call. Either way the blends' gradients are fused into the step kernels (see
+deformable_warp_kernels.py).
 """
 from __future__ import annotations
 
@@ -98,39 +100,80 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
         return grad_out.clone(), ga, go, or_empty(gs, x), or_empty(gsw, x)
     _check_int32(x, kernel_size, T)
     L = _Launcher(x, (kernel_size,), "deformable_warp_kernels")
-    before = sparse is not None and inject == "before"
-    after = sparse is not None and inject == "after"
-    n = x.numel()
-    rowptr, ent = _csr(L, offset, B, H, W, dilation)
-    a_aff, a_off, a_ga, a_go = L.arr(affinity), L.arr(offset), L.arr(ga), L.arr(go)
-    a_rowptr, a_ent, a_states = L.arr(rowptr), L.arr(ent), L.arr(states)
+    mode = "before" if sparse is not None and inject == "before" else "after" if sparse is not None else None
+    a = dict(aff=L.arr(affinity), off=L.arr(offset), ga=L.arr(ga), go=L.arr(go), states=L.arr(states), x=L.arr(x),
+             s=L.arr(sparse), sw=L.arr(sparse_weight), gs=L.arr(gs), gsw=L.arr(gsw))
+    steps = _steps_gather if torch.are_deterministic_algorithms_enabled() else _steps_scatter
+    gx = steps(L, a, grad_out, x, offset, mode, B, C, H, W, T, dilation)
+    return gx, ga, go, or_empty(gs, x), or_empty(gsw, x)
+
+
+def _steps_scatter(L, a, grad_out, x, offset, mode, B, C, H, W, T, d):
+    """The steps' state gradients by atomic scatter (param_grad with scatter on): returns dL/dx."""
+    n, P = x.numel(), B * H * W
+    # Two work planes: the one holding the gradient with respect to y_t, and the scatter target,
+    # which must start at zero (blend_grad with clear re-zeroes it; otherwise a memset).
+    planes = x.new_zeros((2, *x.shape))
+    flat = [L.arr(planes[0]), L.arr(planes[1])]
+    zeroed = [True, True]
+    gx = torch.empty_like(x) if mode == "before" else torch.zeros_like(x)
+    a_gx = L.arr(gx)
+    g, gi = L.arr(grad_out), None  # the gradient with respect to y_t and its plane (None: grad_out)
+    for t in range(T - 1, -1, -1):
+        if mode == "after":  # through the blend after step t
+            oi = 0 if gi != 0 else 1
+            L.launch("blend_grad", P, g, a["states"], (T + t) * n, a["s"], a["sw"], flat[oi], a["gs"], a["gsw"], 0, C, H, W)
+            g, gi, zeroed[oi] = flat[oi], oi, False
+        ti = 0 if gi != 0 else 1
+        if t == 0 and mode != "before":
+            target = a_gx
+        else:
+            if not zeroed[ti]:
+                planes[ti].zero_()
+            target = flat[ti]
+        L.launch("param_grad", P, a["states"], t * n, g, a["aff"], a["off"], a["ga"], a["go"], target, 1, B, C, H, W, d)
+        if mode == "before":  # through the blend S_t = blend(x_t) before step t; x_t = y_{t-1} (x at t = 0)
+            a_xt, xt_base = (a["x"], 0) if t == 0 else (a["states"], (T + t - 1) * n)
+            di = 1 - ti
+            dst = a_gx if t == 0 else flat[di]
+            L.launch("blend_grad", P, target, a_xt, xt_base, a["s"], a["sw"], dst, a["gs"], a["gsw"], 1, C, H, W)
+            g, gi, zeroed[ti], zeroed[di] = dst, di, True, False
+        else:
+            g, gi, zeroed[ti] = target, ti, False
+    return gx
+
+
+def _steps_gather(L, a, grad_out, x, offset, mode, B, C, H, W, T, d):
+    """The steps' state gradients as gathers over the per-call CSR transpose (deterministic)."""
+    n, P = x.numel(), B * H * W
+    rowptr, ent = _csr(L, offset, B, H, W, d)
+    a_rowptr, a_ent = L.arr(rowptr), L.arr(ent)
     weights = torch.empty(ent.shape, dtype=x.dtype, device=x.device)
     a_w = L.arr(weights)
-    L.launch("entry_weights", B * H * W, a_rowptr, a_ent, a_aff, a_off, a_w, H, W, dilation)
+    L.launch("entry_weights", P, a_rowptr, a_ent, a["aff"], a["off"], a_w, H, W, d)
     # The gradient flows through two work planes in turn (a step's gather reads one and writes
     # the other); the last step writes grad_x. The blends' gradients are fused into
     # gather_grad (before) or one blend_grad pass (after): no torch ops per step.
-    work = x.new_empty((2, *x.shape)) if T > 1 or after else None
+    work = x.new_empty((2, *x.shape)) if T > 1 or mode == "after" else None
     slots = [L.arr(work[0]), L.arr(work[1])] if work is not None else None
     gx = torch.empty_like(x)
-    a_gx, a_x = L.arr(gx), L.arr(x)
-    a_s, a_sw, a_gs, a_gsw = L.arr(sparse), L.arr(sparse_weight), L.arr(gs), L.arr(gsw)
-    P = B * H * W
+    a_gx = L.arr(gx)
     g, g_slot = L.arr(grad_out), None  # the gradient with respect to y_t, and which work plane holds it
     for t in range(T - 1, -1, -1):
-        if after:  # through the blend after step t
+        if mode == "after":  # through the blend after step t
             out_slot = 0 if g_slot != 0 else 1
-            L.launch("blend_grad", P, g, a_states, (T + t) * n, a_s, a_sw, slots[out_slot], a_gs, a_gsw, C, H, W)
+            L.launch("blend_grad", P, g, a["states"], (T + t) * n, a["s"], a["sw"], slots[out_slot], a["gs"], a["gsw"], 0,
+                     C, H, W)
             g, g_slot = slots[out_slot], out_slot
-        L.launch("param_grad", P, a_states, t * n, g, a_aff, a_off, a_ga, a_go, B, C, H, W, dilation)
+        L.launch("param_grad", P, a["states"], t * n, g, a["aff"], a["off"], a["ga"], a["go"], g, 0, B, C, H, W, d)
         out_slot = 0 if g_slot != 0 else 1
         dst = a_gx if t == 0 else slots[out_slot]
         # S_t = blend(x_t) before the step, x_t = y_{t-1} (or x at t = 0)
-        a_xt, xt_base = (a_x, 0) if t == 0 else (a_states, (T + t - 1) * n)
-        L.launch("gather_grad", P, g, a_rowptr, a_ent, a_w, dst, int(before), a_xt, xt_base, a_s, a_sw, a_gs, a_gsw,
-                 B, C, H, W)
+        a_xt, xt_base = (a["x"], 0) if t == 0 else (a["states"], (T + t - 1) * n)
+        L.launch("gather_grad", P, g, a_rowptr, a_ent, a_w, dst, int(mode == "before"), a_xt, xt_base, a["s"], a["sw"],
+                 a["gs"], a["gsw"], B, C, H, W)
         g, g_slot = dst, out_slot
-    return gx, ga, go, or_empty(gs, x), or_empty(gsw, x)
+    return gx
 
 
 OPS = register_deformable_ops("warp", _forward, _backward)

@@ -1,10 +1,12 @@
 """NVIDIA Warp kernels of deformable propagation (the maths of csrc/deformable.cpp).
 
 The forward is a gather (one thread per pixel). The gradient with respect to the propagated
-state is a scatter to the bilinear corners of every sample; to keep it deterministic without
-atomics on floats, the backward first builds the transpose of the sampling pattern as a CSR
-list (per target pixel, the samples that read it, in a fixed order): the offsets do not change
-from step to step, so the list is built once per call and every step is then a gather.
+state is a scatter to the bilinear corners of every sample. By default `param_grad` does it
+with float atomics, in the same pass as the affinity and offset gradients (as DCN's backward
+does). For torch.use_deterministic_algorithms the backward instead builds the transpose of the
+sampling pattern as a CSR list (per target pixel, the samples that read it, in a fixed order):
+the offsets do not change from step to step, so the list is built once per call and every step
+is then a gather (`gather_grad`).
 
 Entry codes: e = ((b*P + pixel) * kk + pos) * 4 + corner, corners 00, 01, 10, 11 (row, column);
 after sorting, `entry_weights` replaces each code by its source pixel and stores its weight.
@@ -79,10 +81,13 @@ def kernels(dtype, k: int) -> dict:
 
     @KERNEL
     def param_grad(S: wp.array(dtype=dtype), s_base: int, h: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                   off: wp.array(dtype=dtype), ga: wp.array(dtype=dtype), go: wp.array(dtype=dtype), B: int, C: int,
-                   H: int, W: int, d: int):
+                   off: wp.array(dtype=dtype), ga: wp.array(dtype=dtype), go: wp.array(dtype=dtype),
+                   acc: wp.array(dtype=dtype), scatter: int, B: int, C: int, H: int, W: int, d: int):
         # Own-pixel gradients of one step, added to ga (B,kk,H,W) and go (B,2kk,H,W): each
-        # element has one owner thread, so the sums are deterministic.
+        # element has one owner thread, so the sums are deterministic. With scatter, also the
+        # state gradient: h * a_pos * corner weight added to acc (B,C,H,W) at every corner
+        # inside, by float atomics (fast, summation order not fixed: the gather_grad path
+        # serves torch.use_deterministic_algorithms).
         tid = wp.tid()
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
@@ -108,6 +113,8 @@ def kernels(dtype, k: int) -> dict:
                     dwx = wp.where(c % 2 == 0, -one, one)
                     ok = corner_ok(yy, xx, H, W)
                     val = wp.where(ok != 0, S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)], zero)
+                    if scatter != 0 and ok != 0:
+                        wp.atomic_add(acc, plane - s_base + yy * W + xx, hv * a * wy * wx)
                     v += wy * wx * val
                     vy += dwy * wx * val
                     vx += wy * dwx * val
@@ -233,9 +240,10 @@ def kernels(dtype, k: int) -> dict:
     @KERNEL
     def blend_grad(g: wp.array(dtype=dtype), y: wp.array(dtype=dtype), y_base: int, sparse: wp.array(dtype=dtype),
                    sw: wp.array(dtype=dtype), g_out: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
-                   grad_sw: wp.array(dtype=dtype), C: int, H: int, W: int):
-        # Through the blend after a step, out = sw*sparse + (1-sw)*y, one pass per pixel:
-        # g_out = (1-sw) g, grad_sparse += sw g, grad_sw += sum_c (sparse - y) g.
+                   grad_sw: wp.array(dtype=dtype), clear: int, C: int, H: int, W: int):
+        # Through a blend out = sw*sparse + (1-sw)*y, one pass per pixel: g_out = (1-sw) g,
+        # grad_sparse += sw g, grad_sw += sum_c (sparse - y) g. With clear, g is zeroed once
+        # read, ready as the next step's scatter target.
         tid = wp.tid()
         P = H * W
         b = tid // P
@@ -245,6 +253,8 @@ def kernels(dtype, k: int) -> dict:
         for ch in range(C):
             i = (b * C + ch) * P + j
             gv = g[i]
+            if clear != 0:
+                g[i] = dtype(0.0)
             grad_sparse[i] = grad_sparse[i] + s * gv
             acc += (sparse[i] - y[y_base + i]) * gv
             g_out[i] = (dtype(1.0) - s) * gv

@@ -141,7 +141,7 @@ def _deformable_inputs(B=2, C=2, H=37, W=29, k=3, device="cuda", dtype=torch.flo
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 @pytest.mark.parametrize("k,d,inject", [(3, 1, "before"), (3, 2, "after"), (5, 1, "before")])
-def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, inject):
+def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, inject, deterministic):
     from sspn_ops import deformable_propagate
 
     ts = [t.requires_grad_() for t in _deformable_inputs(k=k)]
@@ -156,8 +156,9 @@ def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, in
     torch.testing.assert_close(runs[0][0], ref, rtol=0, atol=1e-12)
     for got, want in zip(runs[0][1:], torch.autograd.grad(ref, ts, torch.ones_like(ref))):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-9)
-    for a, b in zip(runs[0], runs[1]):
-        assert torch.equal(a, b), "the warp deformable backward must be deterministic"
+    if deterministic:  # the default backward's float atomics may sum in any order
+        for a, b in zip(runs[0], runs[1]):
+            assert torch.equal(a, b), "under use_deterministic_algorithms the warp deformable backward must be deterministic"
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")

@@ -73,7 +73,7 @@ def test_zero_offsets_equal_dilated_propagation_with_given_centre(k):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("inject", ["before", "after"])
-def test_gradients_to_x_affinity_and_offset(backend, inject):
+def test_gradients_to_x_affinity_and_offset(backend, inject, deterministic):
     x, aff, off, sparse, sw = _inputs(3, B=1, H=4, W=4, scale=0.3)
     # Keep samples away from integer positions, where bilinear weights are not differentiable.
     off = off + 0.25
@@ -101,7 +101,7 @@ def test_bad_input(kwargs, exc, match):
 @pytest.mark.parametrize("backend", FAST)
 @pytest.mark.parametrize("case", [dict(iterations=0), dict(iterations=1), dict(B=0), dict(H=1, W=1), dict(sparse=False),
                                   dict(C=3, iterations=3), dict(inject="after", iterations=3)], ids=str)
-def test_backend_equals_reference_forward_and_gradients(backend, case):
+def test_backend_equals_reference_forward_and_gradients(backend, case, deterministic):
     c = dict(case)
     use_sparse = c.pop("sparse", True)
     iterations = c.pop("iterations", 2)
