@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One call on the GPU machine (see README, "GPU"): builds the extension in place, then runs the
 # stages named as arguments, logs under $OUT. Stages: tests, profile, levels, bench-sspn,
-# bench-train, bench-cspn, deformable, deformable-compiled, completion, models, models-configs, models-profile, pytest-bench. The GPU machine has torch, torchvision and Triton
+# bench-train, bench-cspn, deformable, deformable-compiled, completion, models, models-configs, models-profile, model-parts, pytest-bench. The GPU machine has torch, torchvision and Triton
 # but not OpenCV or h5py: the completion stage needs an opencv-python-headless wheel
 # carried over and installed into the same --target as Warp (README, "GPU").
 set -uo pipefail
@@ -46,6 +46,8 @@ for stage in "$@"; do
     models-configs)
       python3 benchmarks/model_speed.py --device cuda --no-train --configs eager-fp32,eager-tf32,graph-fp32,graph-tf32 \
         --json "$OUT/models_configs.json" 2>&1 | tee "$OUT/models_configs.txt" ;;
+    model-parts)
+      python3 benchmarks/model_parts.py --layouts 2>&1 | tee "$OUT/model_parts.txt" ;;
     pytest-bench)
       python3 -m pytest -q benchmarks/test_bench_ops.py benchmarks/test_bench_models.py --benchmark-only \
         --bench-device cuda -p no:cacheprovider 2>&1 | tee "$OUT/pytest_bench.txt" | tail -40 ;;

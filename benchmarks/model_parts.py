@@ -1,0 +1,84 @@
+"""Where SSPN's and CSPN's inference time goes (issue 6): backbone, heads, propagation.
+
+Each part is captured as a CUDA graph and replayed (no launch overhead), fp32 with and without
+TF32, at 960x640 B=1: the backbone (U-Net), the heads on its features (SSPN: initial-depth head,
+four 3x3 heads of 9 channels, TGASS and sigmoid; CSPN: one 3x3 head of 9 channels), each SSPN
+head alone, and the whole model (the propagation is the rest). ``--layouts`` adds the whole
+model in channels_last memory format, which cuDNN may serve with faster kernels.
+
+Run on the GPU machine: python3 benchmarks/model_parts.py [--repeat 50]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sspn_ops.affinity import normalize_affinity  # noqa: E402
+from sspn_ops.bench import captured, cuda_event_times, machine_description  # noqa: E402
+from sspn_ops.models import build_model  # noqa: E402
+from model_speed import inputs, set_tf32  # noqa: E402
+
+
+def graph_ms(fn, device, repeat):
+    with torch.no_grad():
+        fn()  # cudnn.benchmark's autotuning outside the capture
+        torch.cuda.synchronize()
+        g = captured(fn, device)
+        return statistics.median(cuda_event_times(g, repeat))
+
+
+def sspn_heads(model, feats):
+    model.init_head(feats[8])
+    for s, h in zip((8, 4, 2, 1), model.heads):
+        out = h(feats[s])
+        normalize_affinity(out[:, :8], "tgass")
+        torch.sigmoid(out[:, 8:9])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=50)
+    p.add_argument("--layouts", action="store_true", help="also time the models in channels_last")
+    args = p.parse_args()
+    device = torch.device("cuda")
+    torch.backends.cudnn.benchmark = True
+    print(f"960x640 B=1 inference, CUDA graph replays, median of {args.repeat}, on {machine_description(device)}")
+    rgb, sparse, mask, _ = inputs(1, 640, 960, device)
+    for tf32 in (False, True):
+        set_tf32(tf32)
+        tag = "TF32" if tf32 else "fp32"
+        for name in ("sspn", "cspn"):
+            model = build_model(name).to(device).eval()
+            with torch.no_grad():
+                feats = model.backbone(rgb, sparse * mask)
+            rows = {"whole model": lambda: model(rgb, sparse, mask),
+                    "backbone": lambda: model.backbone(rgb, sparse * mask)}
+            if name == "sspn":
+                rows["heads (all, + TGASS, sigmoid)"] = lambda: sspn_heads(model, feats)
+                rows["init head 1/8"] = lambda: model.init_head(feats[8])
+                for s, h in zip((8, 4, 2, 1), model.heads):
+                    rows[f"head 1/{s}"] = lambda h=h, s=s: h(feats[s])
+            else:
+                rows["head 1/1"] = lambda: model.head(feats[1])
+            times = {k: graph_ms(f, device, args.repeat) for k, f in rows.items()}
+            if args.layouts:
+                cl = build_model(name).to(device).eval().to(memory_format=torch.channels_last)
+                r, s_, m = (t.contiguous(memory_format=torch.channels_last) for t in (rgb, sparse, mask))
+                times["whole model, channels_last"] = graph_ms(lambda: cl(r, s_, m), device, args.repeat)
+                times["backbone, channels_last"] = graph_ms(lambda: cl.backbone(r, s_ * m), device, args.repeat)
+                del cl
+            heads = times.get("heads (all, + TGASS, sigmoid)", times.get("head 1/1"))
+            times["propagation (whole - backbone - heads)"] = times["whole model"] - times["backbone"] - heads
+            for k, v in times.items():
+                print(f"{tag:5s} {name:5s} {k:42s} {v:8.3f} ms", flush=True)
+            del model, feats
+
+
+if __name__ == "__main__":
+    main()
