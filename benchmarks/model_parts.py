@@ -4,7 +4,8 @@ Each part is captured as a CUDA graph and replayed (no launch overhead), fp32 wi
 TF32, at 960x640 B=1: the backbone (U-Net), the heads on its features (SSPN: initial-depth head,
 four 3x3 heads of 9 channels, TGASS and sigmoid; CSPN: one 3x3 head of 9 channels), each SSPN
 head alone, and the whole model (the propagation is the rest). ``--layouts`` adds the whole
-model in channels_last memory format, which cuDNN may serve with faster kernels.
+model in channels_last memory format, which cuDNN may serve with faster kernels, and the whole
+model with batch norm folded into the convolutions (``sspn_ops.models.fold_batchnorm``).
 
 Run on the GPU machine: python3 benchmarks/model_parts.py [--repeat 50]
 """
@@ -21,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops.affinity import normalize_affinity  # noqa: E402
 from sspn_ops.bench import captured, cuda_event_times, machine_description  # noqa: E402
-from sspn_ops.models import build_model  # noqa: E402
+from sspn_ops.models import build_model, fold_batchnorm  # noqa: E402
 from model_speed import inputs, set_tf32  # noqa: E402
 
 
@@ -44,7 +45,7 @@ def sspn_heads(model, feats):
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=50)
-    p.add_argument("--layouts", action="store_true", help="also time the models in channels_last")
+    p.add_argument("--layouts", action="store_true", help="also time the models in channels_last (plain and BN folded)")
     args = p.parse_args()
     device = torch.device("cuda")
     torch.backends.cudnn.benchmark = True
@@ -72,7 +73,12 @@ def main() -> None:
                 r, s_, m = (t.contiguous(memory_format=torch.channels_last) for t in (rgb, sparse, mask))
                 times["whole model, channels_last"] = graph_ms(lambda: cl(r, s_, m), device, args.repeat)
                 times["backbone, channels_last"] = graph_ms(lambda: cl.backbone(r, s_ * m), device, args.repeat)
-                del cl
+                fcl = fold_batchnorm(cl)
+                times["whole model, channels_last, BN folded"] = graph_ms(lambda: fcl(r, s_, m), device, args.repeat)
+                del cl, fcl
+            folded = fold_batchnorm(model)
+            times["whole model, BN folded"] = graph_ms(lambda: folded(rgb, sparse, mask), device, args.repeat)
+            del folded
             heads = times.get("heads (all, + TGASS, sigmoid)", times.get("head 1/1"))
             times["propagation (whole - backbone - heads)"] = times["whole model"] - times["backbone"] - heads
             for k, v in times.items():

@@ -161,3 +161,33 @@ def test_loss_gradient_reaches_every_scale():
     multiscale_l1_loss(preds, gt).backward()
     for w, p in zip((1, 2, 3, 4), preds):
         assert torch.isclose(p.grad.abs().sum(), torch.tensor(float(w)))
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_fold_batchnorm_keeps_the_eval_outputs(name):
+    from sspn_ops.models import fold_batchnorm
+
+    torch.manual_seed(3)
+    model = build_model(name).eval()
+    with torch.no_grad():  # running statistics and affine parameters far from the identity
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(std=0.1)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(std=0.1)
+    folded = fold_batchnorm(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == 46  # untouched: 36 encoder, 10 decoder
+    rgb, sparse, mask, _ = batch(1, 32, 48)
+    with torch.no_grad():
+        want, got = model(rgb, sparse, mask), folded(rgb, sparse, mask)
+    for key in ("depth", "initial"):
+        torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-5)
+
+
+def test_fold_batchnorm_rejects_what_is_not_a_module():
+    from sspn_ops.models import fold_batchnorm
+
+    with pytest.raises(TypeError, match="model must be a torch.nn.Module, got dict"):
+        fold_batchnorm({})

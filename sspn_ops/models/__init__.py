@@ -15,6 +15,7 @@ from typing import Any
 from torch import nn
 
 from .cspn import CSPN
+from .inference import fold_batchnorm
 from .nlspn import NLSPN
 from .resnet import ResNet34Encoder, load_torchvision_resnet34
 from .sspn import SSPN
@@ -39,4 +40,4 @@ def count_parameters(model: nn.Module) -> int:
 
 
 __all__ = ["CSPN", "MODELS", "NLSPN", "PAPER_PARAMETERS_M", "ResNet34Encoder", "SSPN", "UNet", "build_model",
-           "count_parameters", "load_torchvision_resnet34"]
+           "count_parameters", "fold_batchnorm", "load_torchvision_resnet34"]
