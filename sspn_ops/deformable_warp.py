@@ -1,17 +1,16 @@
 """The ``warp`` backend of ``deformable_propagate``: deformable_warp_kernels.py as custom ops.
 
 Launched on torch's current stream, buffers allocated by torch, no host synchronisation, on
-CUDA and on Warp's CPU device (serial; for tests). Blends between forward steps are single
-torch ``lerp`` kernels. The backward scatters the state gradient to the bilinear corners with
-float atomics, in the pass that computes the affinity and offset gradients; under
+CUDA and on Warp's CPU device (serial; for tests). The blends between forward steps are
+written by the step kernels themselves (one ``lerp`` before the first). The backward scatters
+the state gradient to the bilinear corners with float atomics, in the pass that computes the
+affinity and offset gradients; under
 ``torch.use_deterministic_algorithms(True)`` it is instead a gather over a per-call CSR list of
 the samples that read each pixel, sorted by sample, with each entry's weight computed once per
 call. Either way the blends' gradients are fused into the step kernels (see
 deformable_warp_kernels.py).
 """
 from __future__ import annotations
-
-from typing import Optional
 
 import torch
 from torch import Tensor
@@ -28,11 +27,6 @@ def _check_int32(x: Tensor, k: int, iterations: int) -> None:
                          f"(x {tuple(x.shape)}, kernel_size {k}, {iterations} iterations): split the batch")
 
 
-def _blend(t: Tensor, sparse: Tensor, sw: Tensor, out: Optional[Tensor] = None) -> Tensor:
-    # sw * sparse + (1 - sw) * t in one kernel
-    return torch.lerp(t, sparse, sw.expand_as(t), out=out) if out is not None else torch.lerp(t, sparse, sw.expand_as(t))
-
-
 def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, save_states):
     if IMPORT_ERROR:
         raise RuntimeError(IMPORT_ERROR)
@@ -44,28 +38,37 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
         return x.clone(), states
     _check_int32(x, kernel_size, T)
     L = _Launcher(x, (kernel_size,), "deformable_warp_kernels")
-    before = sparse is not None and inject == "before"
-    after = sparse is not None and inject == "after"
-    a_aff, a_off = L.arr(affinity), L.arr(offset)
+    mode = "before" if sparse is not None and inject == "before" else "after" if sparse is not None else None
+    a_aff, a_off, a_s, a_sw = L.arr(affinity), L.arr(offset), L.arr(sparse), L.arr(sparse_weight)
     n = x.numel()
-    prev = x
-    work = None if save_states else x.new_empty((2, *x.shape))  # S_t and y_t when nothing is saved
-    flat_states = L.arr(states) if save_states else None
+    out = torch.empty_like(x)
+    a_out = L.arr(out)
+    # S_0: the blend of x (before) or x itself. Each step then writes the next step's input
+    # (blended unless there is no sparse input) and, when states are saved, its own output y_t;
+    # the last step writes `out` (blended with "after").
+    if save_states:
+        a_states = L.arr(states)
+        S = states[0, 0]
+        torch.lerp(x, sparse, sparse_weight.expand_as(x), out=S) if mode == "before" else S.copy_(x)
+        a_S, s_base = a_states, 0
+    else:
+        work = x.new_empty((2, *x.shape)) if T > 1 else None
+        slots = [L.arr(work[0]), L.arr(work[1])] if work is not None else None
+        a_S, s_base = (L.arr(torch.lerp(x, sparse, sparse_weight.expand_as(x))) if mode == "before" else L.arr(x)), 0
     for t in range(T):
-        if save_states:
-            S = states[0, t]
-            _blend(prev, sparse, sparse_weight, out=S) if before else S.copy_(prev)
-            a_S, s_base = flat_states, t * n
-            y, a_y, y_base = states[1, t], flat_states, (T + t) * n
+        last = t == T - 1
+        blend = int(mode == "after" if last else mode is not None)
+        if last:
+            a_n, n_base = a_out, 0
+        elif save_states:
+            a_n, n_base = a_states, (t + 1) * n
         else:
-            S = _blend(prev, sparse, sparse_weight, out=work[0]) if before else prev
-            a_S, s_base = L.arr(S), 0
-            y = work[1] if S.data_ptr() != work[1].data_ptr() else work[0]
-            a_y, y_base = L.arr(y), 0
-        L.launch("step", B * H * W, a_S, s_base, a_aff, a_off, a_y, y_base, B, C, H, W, dilation)
-        prev = _blend(y, sparse, sparse_weight) if after else y
-    # Without an after-blend the result is a view of a work or state buffer: outputs own theirs.
-    return (prev if after else prev.clone()), states
+            a_n, n_base = slots[t % 2], 0
+        a_y, y_base = (a_states, (T + t) * n) if save_states else (a_out, 0)
+        L.launch("step", B * H * W, a_S, s_base, a_aff, a_off, a_y, y_base, int(save_states), a_n, n_base, blend, a_s,
+                 a_sw, B, C, H, W, dilation)
+        a_S, s_base = a_n, n_base
+    return out, states
 
 
 def _csr(L: _Launcher, offset: Tensor, B: int, H: int, W: int, dilation: int):

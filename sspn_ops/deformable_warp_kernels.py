@@ -57,12 +57,19 @@ def kernels(dtype, k: int) -> dict:
 
     @KERNEL
     def step(S: wp.array(dtype=dtype), s_base: int, aff: wp.array(dtype=dtype), off: wp.array(dtype=dtype),
-             y: wp.array(dtype=dtype), y_base: int, B: int, C: int, H: int, W: int, d: int):
-        # y(p) = sum_pos a_pos(p) * bilinear(S, p + p_pos + offset_pos(p)), corners outside 0.
+             y: wp.array(dtype=dtype), y_base: int, write_y: int, nxt: wp.array(dtype=dtype), nxt_base: int,
+             blend: int, sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype), B: int, C: int, H: int, W: int,
+             d: int):
+        # y(p) = sum_pos a_pos(p) * bilinear(S, p + p_pos + offset_pos(p)), corners outside 0;
+        # y is stored if write_y, and nxt = sw*sparse + (1-sw)*y (blend) or y (the next
+        # step's input, or the output) always: no separate blend or copy per step.
         tid = wp.tid()
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
+        s = zero
+        if blend != 0:
+            s = sw[b * P + pix]
         for ch in range(C):
             plane = s_base + (b * C + ch) * P
             acc = zero
@@ -77,7 +84,12 @@ def kernels(dtype, k: int) -> dict:
                     val = S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)]
                     v += wp.where(ok != 0, wy * wx * val, zero)
                 acc += aff[(b * kk + pos) * P + pix] * v
-            y[y_base + (b * C + ch) * P + pix] = acc
+            i = (b * C + ch) * P + pix
+            if write_y != 0:
+                y[y_base + i] = acc
+            if blend != 0:
+                acc = s * sparse[i] + (dtype(1.0) - s) * acc
+            nxt[nxt_base + i] = acc
 
     @KERNEL
     def param_grad(S: wp.array(dtype=dtype), s_base: int, h: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
