@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .custom_op import empty_like_or_none, or_empty, register_deformable_ops
+from .custom_op import or_empty, register_deformable_ops
 from .warp_backend import IMPORT_ERROR, _Launcher
 
 
