@@ -17,9 +17,9 @@ peak memory, and the first call in seconds: for ``compiled`` that is torch.compi
 time, which for 18 steps forward+backward can take minutes; for ``warp+graph`` the capture.
 An implementation that fails prints its row with the reason and the run goes on.
 
-``--launch 256x2`` builds the warp kernels with another launch shape (threads per block x
-minimum resident blocks per multiprocessor; shipped 256x4, i.e. at most 64 registers, where the
-forward step spills 120 bytes), in a Warp kernel cache of its own: run once per shape.
+``--launch 256x4`` builds the warp kernels with another launch shape (threads per block x
+minimum resident blocks per multiprocessor; shipped 256x2, i.e. at most 128 registers; at 256x4
+the forward step spills 120 bytes), in a Warp kernel cache of its own: run once per shape.
 
 Run on the GPU machine:
     python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph] [--launch 256x2]

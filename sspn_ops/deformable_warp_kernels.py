@@ -23,7 +23,9 @@ from .warp_kernels import pixel_of
 
 BLOCK = 256
 _OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
-KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **_OPTIONS)
+# At most 128 registers: at 64 (256x4) the forward step spilled 120 bytes, and on an H100 it ran
+# 14-16% slower than at 256x2 (benchmarks/results_h100_deformable_v2.txt); the backward the same.
+KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **_OPTIONS)
 
 
 @functools.lru_cache(maxsize=None)
