@@ -191,3 +191,18 @@ def test_fold_batchnorm_rejects_what_is_not_a_module():
 
     with pytest.raises(TypeError, match="model must be a torch.nn.Module, got dict"):
         fold_batchnorm({})
+
+
+def test_fold_batchnorm_leaves_a_batchnorm_before_its_convolution():
+    from sspn_ops.models import fold_batchnorm
+
+    torch.manual_seed(4)
+    model = torch.nn.Sequential(torch.nn.BatchNorm2d(3), torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4)).eval()
+    with torch.no_grad():
+        model[0].running_mean.normal_()
+        model[2].running_var.uniform_(0.5, 2.0)
+    folded = fold_batchnorm(model)
+    assert isinstance(folded[0], torch.nn.BatchNorm2d) and isinstance(folded[2], torch.nn.Identity)
+    x = torch.randn(2, 3, 8, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), model(x), rtol=1e-5, atol=1e-6)
