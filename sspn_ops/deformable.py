@@ -44,7 +44,10 @@ def deformable_propagate(
             "reference".
 
     Returns:
-        (B,C,H,W), differentiable in x, affinity, offset, sparse and sparse_weight.
+        (B,C,H,W), differentiable in x, affinity, offset, sparse and sparse_weight. The
+        ``warp`` backward adds the state gradient with float atomics, as DCN's does, so reruns
+        may differ in the last bits; under ``torch.use_deterministic_algorithms(True)`` it runs
+        a deterministic (slower) gather instead. The ``cpu`` backward is always deterministic.
     """
     if backend is not None and not isinstance(backend, str):
         raise TypeError(f"backend must be a string or None, got {backend!r} of type {type(backend).__name__}")
