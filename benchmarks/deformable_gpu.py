@@ -22,7 +22,7 @@ minimum resident blocks per multiprocessor; shipped 256x2, i.e. at most 128 regi
 the forward step spills 120 bytes), in a Warp kernel cache of its own: run once per shape.
 
 Run on the GPU machine:
-    python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph] [--launch 256x2]
+    python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph] [--launch 256x4]
 """
 from __future__ import annotations
 

@@ -80,8 +80,8 @@ def experiments(device, repeat, rgb, sparse, mask) -> None:
                 eager = statistics.median(wall_times(run, device, repeat, 3))
                 print(f"{tag} {name} heads {k}x{k}: eager {eager:.2f} ms, graph {graph_ms(run, device, repeat):.2f} ms",
                       flush=True)
-            for label, m in (("plain", build_model(name).to(device).eval()), ("BN folded", None)):
-                m = m if m is not None else fold_batchnorm(build_model(name).to(device).eval())
+            base = build_model(name).to(device).eval()
+            for label, m in (("plain", base), ("BN folded", fold_batchnorm(base))):
 
                 def run():
                     with torch.no_grad():
