@@ -19,7 +19,7 @@ if sys.platform.startswith("linux"):
     link_args.append("-fopenmp")
 
 ext = Pybind11Extension(
-    "sspn_ops._C",
+    "sspn_ops.backends.cpu._C",
     sources=["python/bindings.cpp", "csrc/propagate.cpp", "csrc/parallel_for.cpp", "csrc/workspace.cpp", "csrc/deformable.cpp"],
     include_dirs=["csrc"],
     cxx_std=17,

@@ -17,9 +17,9 @@ import time
 
 import torch
 
-from sspn_ops.completion import CSPN_SCHEDULE, complete_depth
-from sspn_ops.demo_scene import room_scene
-from sspn_ops.sampling import sift_keypoints, sparse_from_depth
+from sspn_ops.completion.core import CSPN_SCHEDULE, complete_depth
+from sspn_ops.completion.demo_scene import room_scene
+from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
 
 
 def _median_ms(fn, repeat: int, sync) -> float:

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sspn_ops.completion import CSPN_SCHEDULE, SSPN_SCHEDULE, complete_depth
-from sspn_ops.depth_io import read_depth, read_rgb
+from sspn_ops.completion.core import CSPN_SCHEDULE, SSPN_SCHEDULE, complete_depth
+from sspn_ops.completion.depth_io import read_depth, read_rgb
 from sspn_ops.metrics import depth_metrics
-from sspn_ops.sampling import sift_keypoints, sparse_from_depth
+from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
 
 
 def open3d_nyu_depth(path: Path) -> np.ndarray:

@@ -38,8 +38,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops import deformable_propagate, reference  # noqa: E402
-from sspn_ops.bench import captured, cuda_event_times, one_line  # noqa: E402
-from sspn_ops.cli import csv_choices  # noqa: E402
+from sspn_ops.bench.harness import captured, cuda_event_times, one_line  # noqa: E402
+from sspn_ops.cli.main import csv_choices  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.
@@ -147,7 +147,7 @@ def set_launch_shape(ap, text):
         ap.error(f"--launch: {text!r} is not THREADSxBLOCKS (e.g. 256x2)")
     import warp as wp
 
-    from sspn_ops import deformable_warp_kernels as dk
+    from sspn_ops.backends.warp import deformable_kernels as dk
 
     block, blocks = int(parts[0]), int(parts[1])
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_deformable_{text}"

@@ -47,7 +47,8 @@ def main() -> int:
 
     wp.config.quiet = True
     wp.init()
-    from sspn_ops import deformable_warp_kernels, warp_kernels
+    from sspn_ops.backends.warp import deformable_kernels as deformable_warp_kernels
+    from sspn_ops.backends.warp import dilated_kernels as warp_kernels
 
     dtype = getattr(wp, args.dtype)
     groups = {"dilated": warp_kernels.kernels(dtype, args.kernel_size, 1),

@@ -24,8 +24,8 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sspn_ops.affinity import normalize_affinity  # noqa: E402
-from sspn_ops.bench import captured, cuda_event_times, machine_description, wall_times  # noqa: E402
+from sspn_ops.ops.affinity import normalize_affinity  # noqa: E402
+from sspn_ops.bench.harness import captured, cuda_event_times, machine_description, wall_times  # noqa: E402
 from sspn_ops.models import build_model, fold_batchnorm  # noqa: E402
 from model_speed import inputs, set_tf32  # noqa: E402
 

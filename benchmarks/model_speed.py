@@ -8,7 +8,7 @@ with the plain-PyTorch reference ops; and training throughput.
 Inference: eval mode, ``torch.no_grad``, 800 random sparse samples; fps = batch / median time of
 --repeat runs after --warmup. One table per configuration of --configs (default eager-fp32):
 ``eager`` calls the model, ``graph`` captures the call once as a CUDA graph
-(``sspn_ops.bench.captured``) and times its replay; ``fp32`` is strict fp32, ``tf32`` allows TF32
+(``sspn_ops.bench.harness.captured``) and times its replay; ``fp32`` is strict fp32, ``tf32`` allows TF32
 in cuDNN convolutions and matmuls. Both graph and TF32 need CUDA: on the CPU such configurations
 are skipped with a note. A model whose capture fails gets a row with the reason. Peak memory: on
 CUDA the allocator's peak over the whole call (model weights included: what a process needs to
@@ -28,11 +28,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sspn_ops.bench import captured, machine_description, one_line, sync, wall_times  # noqa: E402
-from sspn_ops.cli import csv_choices  # noqa: E402
-from sspn_ops.memory import peak_memory  # noqa: E402
+from sspn_ops.bench.harness import captured, machine_description, one_line, sync, wall_times  # noqa: E402
+from sspn_ops.cli.main import csv_choices  # noqa: E402
+from sspn_ops.bench.memory import peak_memory  # noqa: E402
 from sspn_ops.models import MODELS, build_model  # noqa: E402
-from sspn_ops.training import train_step  # noqa: E402
+from sspn_ops.training.loop import train_step  # noqa: E402
 
 BACKENDS = {"fused": None, "reference": "reference"}
 CONFIGS = ("eager-fp32", "eager-tf32", "graph-fp32", "graph-tf32")

@@ -34,7 +34,7 @@ def main() -> int:
         print(f"no NYUv2 .h5 frames under {SHARED}", file=sys.stderr)
         return 2
     sys.path.insert(0, str(ROOT))
-    from sspn_ops.cli import main as cli
+    from sspn_ops.cli.main import main as cli
 
     rc = cli(["train", "--model", args.model, "--train", *map(str, files), "--crop", "416,544", "--size", args.size,
               "--sampling", "keypoint", "--no-augment", "--repeat", "30", "--batch-size", "4",

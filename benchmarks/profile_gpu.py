@@ -16,8 +16,8 @@ import collections
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from sspn_ops.bench import make_step
-from sspn_ops.workloads import WORKLOADS
+from sspn_ops.bench.harness import make_step
+from sspn_ops.bench.workloads import WORKLOADS
 
 
 def main() -> None:

@@ -31,7 +31,7 @@ REPS, STEPS = 10, 8
 def level_inputs(H, W, device):
     import torch
 
-    from sspn_ops.affinity import normalize_affinity
+    from sspn_ops.ops.affinity import normalize_affinity
 
     g = torch.Generator().manual_seed(0)
     mask = (torch.rand(1, 1, H, W, generator=g) < 0.01).float()
@@ -44,7 +44,7 @@ def graph_ms(fn, device) -> float:
     """Median ms of one replay of a graph holding REPS calls of `fn`."""
     import statistics
 
-    from sspn_ops.bench import captured, cuda_event_times
+    from sspn_ops.bench.harness import captured, cuda_event_times
 
     def many():
         for _ in range(REPS):
@@ -89,7 +89,7 @@ def child(variant: str) -> None:
     block, blocks = (int(v) for v in shape.split("x"))
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_{variant}"
     wp.config.quiet = True
-    from sspn_ops import warp_kernels as wk
+    from sspn_ops.backends.warp import dilated_kernels as wk
     from sspn_ops import dilated_propagate
 
     wk.FORWARD_PIXELS = int(pixels or 1)

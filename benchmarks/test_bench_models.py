@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from model_speed import inputs
-from sspn_ops.bench import sync
-from sspn_ops.memory import peak_memory
+from sspn_ops.bench.harness import sync
+from sspn_ops.bench.memory import peak_memory
 from sspn_ops.models import MODELS, build_model
-from sspn_ops.training import train_step
+from sspn_ops.training.loop import train_step
 
 OPS = {"fused": None, "reference": "reference"}
 

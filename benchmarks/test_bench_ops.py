@@ -1,17 +1,17 @@
 """pytest-benchmark suite: the fused backends against the eager and compiled reference.
 
-Workloads from sspn_ops.workloads (the SSPN schedule and CSPN's 24 iterations), forward and
+Workloads from sspn_ops.bench.workloads (the SSPN schedule and CSPN's 24 iterations), forward and
 forward+backward. Peak memory of one extra run is stored in each benchmark's extra_info
 (``--benchmark-json`` keeps it). Compare rows of one run only: the machines are shared.
 """
 import pytest
 import torch
 
-from sspn_ops.backends import BACKENDS
-from sspn_ops.bench import MODES, make_step
-from sspn_ops.call_cost import call_table, first_call
-from sspn_ops.memory import peak_memory
-from sspn_ops.workloads import WORKLOADS
+from sspn_ops.backends.registry import BACKENDS
+from sspn_ops.bench.harness import MODES, make_step
+from sspn_ops.bench.call_cost import call_table, first_call
+from sspn_ops.bench.memory import peak_memory
+from sspn_ops.bench.workloads import WORKLOADS
 
 def _impls():
     fused = [n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None]

@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops.models import build_model  # noqa: E402
-from sspn_ops.training import train_step  # noqa: E402
+from sspn_ops.training.loop import train_step  # noqa: E402
 
 # Kernel names of the op (Warp names kernels after their Python function, plus a hash).
 PROPAGATION_KERNELS = ("forward_step", "backward_step", "accumulate", "centre_weight", "confidence_grad",

@@ -29,7 +29,7 @@ fi
 pip_install setuptools wheel "pybind11>=2.12" "numpy>=1.22" "tqdm>=4.60" ${SSPN_EXTRA:-}
 stamp="$VENV/.sspn_ops_build"
 sources="$(cd "$ROOT" && cat setup.py pyproject.toml csrc/* python/* | cksum)"
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$sources" ] || ! "$PY" -c "import sspn_ops._C" 2>/dev/null; then
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$sources" ] || ! "$PY" -c "import sspn_ops.backends.cpu._C" 2>/dev/null; then
   echo "[sspn_ops] building the extension" >&2
   (cd "$ROOT" && pip_install --no-build-isolation --no-deps -e .)
   echo "$sources" > "$stamp"

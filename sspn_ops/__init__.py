@@ -6,15 +6,16 @@
 Importing this package loads the compiled CPU extension if it is built and compiles nothing;
 OpenCV and matplotlib (depth completion, figures) are imported only when used.
 """
-from . import nn, reference
-from .affinity import normalize_affinity
-from .backends import available_backends
-from .completion import complete_depth
-from .deformable import deformable_propagate
+from . import nn
+from .spec import reference
+from .ops.affinity import normalize_affinity
+from .backends.registry import available_backends
+from .completion.core import complete_depth
+from .ops.deformable import deformable_propagate
 from .metrics import depth_metrics
-from .propagate import dilated_propagate
-from .sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
-from .schedule import coarse_to_fine_propagate, pool_sparse
+from .ops.dilated import dilated_propagate
+from .completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
+from .ops.schedule import coarse_to_fine_propagate, pool_sparse
 
 __version__ = "0.1.0"
 

@@ -8,7 +8,7 @@ from typing import Optional
 
 import torch
 
-from sspn_ops.backends import BACKENDS
+from sspn_ops.backends.registry import BACKENDS
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ import torch
 
 from propagate_cases import Case, make_inputs
 from sspn_ops import dilated_propagate, reference
-from sspn_ops.backends import BACKENDS, select_backend
+from sspn_ops.backends.registry import BACKENDS, select_backend
 
 
 def _good():
@@ -92,7 +92,7 @@ def test_backend_on_wrong_device():
 def test_extension_rejects_bad_buffers_without_crashing():
     import numpy as np
 
-    from sspn_ops import _C
+    from sspn_ops.backends.cpu import _C
 
     x = np.zeros((1, 1, 4, 4), np.float32)
     a = np.zeros((1, 8, 4, 4), np.float32)
@@ -124,7 +124,7 @@ def test_nan_propagates_without_crash():
 
 
 def test_pointer_entry_points_refuse_null_buffers_and_bad_configurations():
-    from sspn_ops import _C
+    from sspn_ops.backends.cpu import _C
 
     x, a, out = torch.zeros(1, 1, 4, 4), torch.zeros(1, 8, 4, 4), torch.zeros(1, 1, 4, 4)
     args = [False, 1, 1, 4, 4, 8, x.data_ptr(), a.data_ptr(), 0, 0, 0, out.data_ptr(), 0, 3, 1, 2, "current", "zeros",
@@ -149,7 +149,8 @@ def test_pointer_entry_points_refuse_null_buffers_and_bad_configurations():
 
 def test_numpy_entry_points_compute_what_the_op_computes():
     """The checked NumPy entry points of _C and the op's pointer path run the same kernels."""
-    from sspn_ops import _C, deformable_propagate
+    from sspn_ops import deformable_propagate
+    from sspn_ops.backends.cpu import _C
 
     g = torch.Generator().manual_seed(0)
     x, a = torch.rand(2, 1, 6, 5, generator=g), torch.rand(2, 8, 6, 5, generator=g) / 8

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from sspn_ops.cli import main
+from sspn_ops.cli.main import main
 
 
 def test_bench_prints_table_and_json(tmp_path, capsys):
@@ -59,8 +59,8 @@ def _scene_files(tmp_path, n=150):
     cv2 = pytest.importorskip("cv2")
     import numpy as np
 
-    from sspn_ops.demo_scene import room_scene
-    from sspn_ops.sampling import sift_keypoints
+    from sspn_ops.completion.demo_scene import room_scene
+    from sspn_ops.completion.sampling import sift_keypoints
 
     rgb, depth = room_scene(96, 128)
     cv2.imwrite(str(tmp_path / "rgb.png"), rgb[..., ::-1])
@@ -172,8 +172,8 @@ def test_complete_with_a_checkpoint_uses_the_trained_model(tmp_path, capsys):
     import numpy as np
     import torch
 
-    from sspn_ops.checkpoint import save_checkpoint
-    from sspn_ops.depth_io import read_rgb, read_sparse
+    from sspn_ops.training.checkpoint import save_checkpoint
+    from sspn_ops.completion.depth_io import read_rgb, read_sparse
     from sspn_ops.models import build_model
 
     _scene_files(tmp_path)

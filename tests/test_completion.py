@@ -3,16 +3,16 @@ import numpy as np
 import pytest
 import torch
 
-from sspn_ops.completion import CSPN_SCHEDULE, complete_depth, complete_depth_detailed, lab_affinity, level_sizes, rgb_to_lab
-from sspn_ops.demo_scene import room_scene
+from sspn_ops.completion.core import CSPN_SCHEDULE, complete_depth, complete_depth_detailed, lab_affinity, level_sizes, rgb_to_lab
+from sspn_ops.completion.demo_scene import room_scene
 from sspn_ops.metrics import depth_metrics
-from sspn_ops.sampling import sift_keypoints, sparse_from_depth
+from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
 
 cv2 = pytest.importorskip("cv2")
 
 
 def _nyu_frames(real):
-    from sspn_ops.depth_io import read_depth, read_rgb
+    from sspn_ops.completion.depth_io import read_depth, read_rgb
 
     frames = []
     rcnn = real / "nyu_rcnn_depth_demo"

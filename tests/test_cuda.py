@@ -23,7 +23,7 @@ def test_matches_reference_on_cuda(backend, case):
 
 
 def test_default_backend_on_cuda_is_warp():
-    from sspn_ops.backends import select_backend
+    from sspn_ops.backends.registry import select_backend
 
     assert select_backend(None, torch.device("cuda")).name == "warp"
 
@@ -198,7 +198,8 @@ def test_deformable_step_equals_torchvision_deform_conv2d(k, d):
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 def test_deformable_warp_opcheck_and_graph_capture_on_cuda():
-    from sspn_ops import deformable_propagate, deformable_warp
+    from sspn_ops import deformable_propagate
+    from sspn_ops.backends.warp import deformable as deformable_warp
 
     x, aff, off, sparse, sw = _deformable_inputs(B=1, C=1, H=9, W=8, dtype=torch.float32)
     torch.library.opcheck(torch.ops.sspn_ops.deformable_propagate_warp.default,
@@ -223,7 +224,7 @@ def test_deformable_warp_opcheck_and_graph_capture_on_cuda():
 @pytest.mark.parametrize("case", [Case(), Case(iterations=5, centre_given=True, center="initial", inject="before"),
                                   FUSED_CASES[1]], ids=lambda c: c.id)
 def test_eager_path_and_custom_op_bit_identical_on_cuda(monkeypatch, case):
-    from sspn_ops import custom_op
+    from sspn_ops.backends import custom_op
 
     inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
     results = []
@@ -238,7 +239,8 @@ def test_eager_path_and_custom_op_bit_identical_on_cuda(monkeypatch, case):
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 def test_deformable_eager_path_and_custom_op_bit_identical_on_cuda(monkeypatch):
-    from sspn_ops import custom_op, deformable_propagate
+    from sspn_ops import deformable_propagate
+    from sspn_ops.backends import custom_op
 
     x, aff, off, sparse, sw = _deformable_inputs(B=2, C=1, H=19, W=17, dtype=torch.float32)
     ts = [t.requires_grad_() for t in (x, aff, off)]
@@ -259,7 +261,7 @@ def test_deformable_eager_path_and_custom_op_bit_identical_on_cuda(monkeypatch):
 def test_eager_calls_on_a_side_stream_and_in_the_callers_graph_capture():
     """The launches follow torch's current stream: a call on a side stream, and forward and
     backward captured in the caller's CUDA graph, give the default stream's result."""
-    from sspn_ops.bench import captured
+    from sspn_ops.bench.harness import captured
 
     case = Case(batch=1, height=33, width=29, iterations=6)
     inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
@@ -300,7 +302,7 @@ def test_eager_calls_on_a_side_stream_and_in_the_callers_graph_capture():
 def test_call_graphs_replay_what_the_launches_do(monkeypatch, case):
     """Each call's launches, replayed from a cached CUDA graph (same buffers) or captured anew
     (new buffers, old ones still alive), give the direct launches' results bit for bit."""
-    from sspn_ops import warp_launch
+    from sspn_ops.backends.warp import launcher as warp_launch
 
     inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
     g = torch.randn_like(inputs["x"])

@@ -3,8 +3,9 @@ import pytest
 import torch
 
 from propagate_cases import Case, call, fast_backends, make_inputs, tensors
-from sspn_ops import custom_op, dilated_propagate, reference
-from sspn_ops.backends import BACKENDS as BACKENDS_BY_NAME
+from sspn_ops import dilated_propagate, reference
+from sspn_ops.backends import custom_op
+from sspn_ops.backends.registry import BACKENDS as BACKENDS_BY_NAME
 
 OPCHECK_CASES = [
     Case(height=6, width=5, iterations=2),

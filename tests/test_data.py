@@ -6,7 +6,7 @@ import torch
 h5py = pytest.importorskip("h5py")
 cv2 = pytest.importorskip("cv2")
 
-from sspn_ops.data import Augmentation, KittiDepthCompletion, NYUv2H5, RGBDFolder, SparseSampler, build_dataset  # noqa: E402
+from sspn_ops.training.data import Augmentation, KittiDepthCompletion, NYUv2H5, RGBDFolder, SparseSampler, build_dataset  # noqa: E402
 
 
 def textured(H, W, seed=0):

@@ -39,7 +39,7 @@ def _inputs(k, B=2, C=1, H=5, W=6, seed=0, scale=1.5):
     return x, aff, off, sparse, sw
 
 
-from sspn_ops import warp_backend
+from sspn_ops.backends.warp import dilated as warp_backend
 
 BACKENDS = ["reference", "cpu"] + (["warp"] if warp_backend.IMPORT_ERROR is None else [])
 FAST = [b for b in BACKENDS if b != "reference"]
@@ -139,7 +139,7 @@ def test_cpu_backend_is_deterministic_across_thread_counts(threads):
 def test_opcheck(backend):
     x, aff, off, sparse, sw = _inputs(3, B=1, H=5, W=4)
     if backend == "warp":
-        from sspn_ops import deformable_warp  # noqa: F401  (registers the op)
+        from sspn_ops.backends.warp import deformable as deformable_warp  # noqa: F401  (registers the op)
     for save in (False, True):
         args = (x.float(), aff.float(), off.float(), sparse.float(), sw.float(), 3, 1, 2, "before", save)
         torch.library.opcheck(getattr(torch.ops.sspn_ops, f"deformable_propagate_{backend}").default, args)

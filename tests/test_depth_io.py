@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from sspn_ops.depth_io import parse_depth_scale, points_to_sparse, read_depth, read_rgb, read_sparse, write_depth_png
+from sspn_ops.completion.depth_io import parse_depth_scale, points_to_sparse, read_depth, read_rgb, read_sparse, write_depth_png
 
 cv2 = pytest.importorskip("cv2")
 

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from sspn_ops.evaluation import evaluate
+from sspn_ops.training.evaluation import evaluate
 
 
 class _Constant(torch.nn.Module):

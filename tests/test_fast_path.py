@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from propagate_cases import EDGE_CASES, FUSED_CASES, Case, call, fast_backends, make_inputs, tensors
-from sspn_ops import custom_op, deformable_propagate, dilated_propagate
-from sspn_ops.backends import BACKENDS
+from sspn_ops import deformable_propagate, dilated_propagate
+from sspn_ops.backends import custom_op
+from sspn_ops.backends.registry import BACKENDS
 
 DILATED_CASES = [
     Case(),

@@ -40,7 +40,7 @@ def test_degenerate_sizes(case):
 
 
 def test_default_backend_on_cpu_is_the_fused_one():
-    from sspn_ops.backends import select_backend
+    from sspn_ops.backends.registry import select_backend
 
     assert select_backend(None, torch.device("cpu")).name == "cpu"
 

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from sspn_ops.loss import multiscale_l1_loss
+from sspn_ops.training.loss import multiscale_l1_loss
 from sspn_ops.models import (MODELS, PAPER_PARAMETERS_M, ResNet34Encoder, build_model, count_parameters,
                              load_torchvision_resnet34)
 

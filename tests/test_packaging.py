@@ -31,7 +31,7 @@ def test_sdist_builds_a_wheel_that_imports_and_runs(tmp_path):
     (wheel,) = (tmp_path / "wheel").glob("sspn_ops-*.whl")
     site = tmp_path / "site"
     _run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)])
-    code = ("import torch, sspn_ops, pathlib; from sspn_ops import _C; "
+    code = ("import torch, sspn_ops, pathlib; from sspn_ops.backends.cpu import _C; "
             "assert pathlib.Path(sspn_ops.__file__).parent.joinpath('py.typed').is_file(); "
             "x = torch.rand(1, 1, 5, 6); a = torch.rand(1, 8, 5, 6) / 8; "
             "out = sspn_ops.dilated_propagate(x, a, iterations=2, backend='cpu'); "

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from sspn_ops.demo_scene import room_scene
-from sspn_ops.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
+from sspn_ops.completion.demo_scene import room_scene
+from sspn_ops.completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
 
 pytest.importorskip("cv2")
 

@@ -13,10 +13,10 @@ import torch
 h5py = pytest.importorskip("h5py")
 cv2 = pytest.importorskip("cv2")
 
-from sspn_ops.cli import main  # noqa: E402
-from sspn_ops.data import NYUv2H5, SparseSampler  # noqa: E402
+from sspn_ops.cli.main import main  # noqa: E402
+from sspn_ops.training.data import NYUv2H5, SparseSampler  # noqa: E402
 from sspn_ops.models import MODELS  # noqa: E402
-from sspn_ops.training import TrainConfig, train  # noqa: E402
+from sspn_ops.training.loop import TrainConfig, train  # noqa: E402
 
 H, W = 64, 96        # the frames on disk; most tests train on a 32x48 crop of them
 CROP = (32, 48)
@@ -59,7 +59,7 @@ def losses(hist):
 
 
 def test_resume_replays_the_loss_curve(frames, tmp_path):
-    from sspn_ops.data import Augmentation
+    from sspn_ops.training.data import Augmentation
 
     aug = dict(augment=Augmentation())
     full = train(config(tmp_path / "full", eval_every=0), dataset(frames, **aug), dataset(frames))

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, call, make_inputs, tensors
-from sspn_ops import dilated_propagate, reference, warp_backend
+from sspn_ops import dilated_propagate, reference
+from sspn_ops.backends.warp import dilated as warp_backend
 
 pytestmark = pytest.mark.skipif(warp_backend.IMPORT_ERROR is not None, reason="warp-lang not installed")
 
@@ -13,7 +14,8 @@ pytestmark = pytest.mark.skipif(warp_backend.IMPORT_ERROR is not None, reason="w
 def fresh_kernels():
     """Forgets built kernels, contexts and recorded launches before and after the test, so that
     a changed compile-time constant takes effect."""
-    from sspn_ops import warp_kernels, warp_launch
+    from sspn_ops.backends.warp import dilated_kernels as warp_kernels
+    from sspn_ops.backends.warp import launcher as warp_launch
 
     def forget():
         warp_kernels.kernels.cache_clear()
@@ -40,10 +42,10 @@ def test_forward_step_with_several_pixels_per_thread(monkeypatch, fresh_kernels,
 
 
 def test_parameters_are_set_by_name_and_checked():
-    from sspn_ops.warp_launch import context
+    from sspn_ops.backends.warp.launcher import context
 
     x = torch.zeros(1, 1, 4, 4)
-    ctx = context(x, "warp_kernels", (3, 1))
+    ctx = context(x, "dilated_kernels", (3, 1))
     rec = ctx.recorded("blend", 16)
     with pytest.raises(KeyError, match="no parameter 'nope'"):
         rec.set(nope=1)

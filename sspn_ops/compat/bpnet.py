@@ -6,8 +6,8 @@ from typing import Optional
 
 from torch import Tensor
 
-from ..affinity import normalize_affinity
-from ..propagate import dilated_propagate
+from ..ops.affinity import normalize_affinity
+from ..ops.dilated import dilated_propagate
 
 EPS = 1e-6
 

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..propagate import dilated_propagate
+from ..ops.dilated import dilated_propagate
 
 
 def scatter_to_gather(guidance: Tensor) -> Tensor:

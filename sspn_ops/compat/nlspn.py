@@ -25,9 +25,9 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
-from ..contract import check_choice, check_int, check_kernel_size
-from ..deformable import deformable_propagate
-from ..reference import bilinear_zero
+from ..spec.contract import check_choice, check_int, check_kernel_size
+from ..ops.deformable import deformable_propagate
+from ..spec.reference import bilinear_zero
 
 AFFINITIES = ("AS", "ASS", "TC", "TGASS")
 

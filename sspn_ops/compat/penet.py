@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..contract import check_int, check_kernel_size
-from ..propagate import dilated_propagate
+from ..spec.contract import check_int, check_kernel_size
+from ..ops.dilated import dilated_propagate
 
 
 def _check_same_size(kernel_size: int, dilation: int, padding: int, stride: int) -> None:

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from ..compat.nlspn import NLSPNPropagation
-from ..contract import check_int
+from ..spec.contract import check_int
 from .unet import UNet, head
 
 

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from ..contract import check_int
+from ..spec.contract import check_int
 
 #: Blocks per stage of ResNet34 and their output channels.
 RESNET34_LAYERS = (3, 4, 6, 3)

@@ -12,9 +12,9 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from ..affinity import normalize_affinity
-from ..contract import check_int
-from ..schedule import coarse_to_fine_propagate, default_dilations
+from ..ops.affinity import normalize_affinity
+from ..spec.contract import check_int
+from ..ops.schedule import coarse_to_fine_propagate, default_dilations
 from .unet import UNet, head
 
 SSPN_STRIDES = (8, 4, 2, 1)

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..contract import check_int
+from ..spec.contract import check_int
 from .resnet import RESNET34_CHANNELS, ResNet34Encoder
 
 #: Decoder channels at strides 16, 8, 4, 2, 1. Chosen so that the three models land on the

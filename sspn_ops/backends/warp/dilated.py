@@ -1,0 +1,147 @@
+"""The ``warp`` backend of ``dilated_propagate``: the kernels of warp_kernels.py.
+
+Launched on torch's current CUDA stream (warp_launch.py: cached recorded launches, parameters
+set by name in place), every buffer allocated by torch, no host synchronisation inside the op,
+so it is safe inside a CUDA graph capture. Runs on CUDA and on Warp's CPU device (serial: for
+testing and machines without a compiler, not for speed).
+
+Warp is imported, initialised and its kernels compiled only on first use, never by
+``import sspn_ops``; Warp's kernel cache (~/.cache/warp) keeps compiled modules across
+processes. ``first_call_seconds()`` reports how long the first call of each (dtype, device,
+kernel configuration) took, kernel build or cache load included.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ...spec.contract import check_dilated_call
+from ..custom_op import DILATED, address, empty_like_or_none, or_empty, register
+from .launcher import IMPORT_ERROR, FirstCall, context, first_call_seconds, run_chain
+
+KERNELS = "dilated_kernels"
+
+
+__all__ = ["IMPORT_ERROR", "OPS", "first_call_seconds"]
+
+
+def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple:
+    """The runtime flags every kernel takes last: derived centre, current centre, confidence."""
+    return int(affinity.shape[1] == kernel_size * kernel_size - 1), int(center == "current"), int(confidence is not None)
+
+
+def check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
+    """The kernels index with 32-bit offsets: every buffer must hold fewer than 2**31 elements."""
+    largest = max(x.numel() * max(iterations, 1), affinity.numel())
+    if largest >= 2**31:
+        raise ValueError(f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} "
+                         f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch")
+
+
+def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject,
+             save_states):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    B, C, H, W = x.shape
+    T = iterations
+    out = torch.empty_like(x)
+    states = x.new_empty((T, *x.shape)) if save_states else None
+    check_int32(x, affinity, T)
+    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
+    first = FirstCall(ctx)
+    derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
+    has_sparse = sparse is not None
+    before = has_sparse and inject == "before"
+    dims = B * H * W
+    # The state buffer: saved states are one (T*B,C,H,W) buffer indexed by step.
+    if save_states:
+        S = states
+    elif before:
+        S = torch.empty_like(x)
+    else:
+        S = x
+    if save_states and not before:
+        states[0].copy_(x)
+    spare = torch.empty_like(x) if not save_states and T > 1 else None
+    threads = -(-dims // ctx.module.FORWARD_PIXELS)
+    K = affinity.shape[1]
+
+    def launches(st) -> None:
+        if before:
+            ctx.launch("blend", dims, st, x=x, sparse=sparse, sw=sparse_weight, out=S, C=C, H=H, W=W)  # into slot 0
+        step = ctx.recorded("forward_step", threads)
+        step.set(x0=x, aff=affinity, conf=confidence, sparse=sparse, sw=sparse_weight, B=B, C=C, H=H, W=W, K=K,
+                 d=dilation, derived=derived, current=current, has_conf=has_conf, stride=threads)
+        set_step = step.setter("S", "s_slot", "out", "o_slot", "do_blend")
+        s_buf, s_slot = S, 0
+        for t in range(T):
+            if t == T - 1:
+                dst, slot = out, 0
+            elif save_states:
+                dst, slot = states, t + 1
+            else:  # alternate so that the last step writes `out` and no step writes what it reads
+                dst, slot = (out, 0) if (T - 1 - t) % 2 == 0 else (spare, 0)
+            set_step(s_buf, s_slot, dst, slot, int(has_sparse and (inject == "after" or t + 1 < T)))
+            step.launch(st)
+            s_buf, s_slot = dst, slot
+
+    run_chain(x, ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject,
+                  save_states),
+              tuple(address(t) for t in (x, affinity, confidence, sparse, sparse_weight, out, S, spare)), launches)
+    first.done()
+    return out, states
+
+
+def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center,
+              padding, inject, sparse_grads):
+    if IMPORT_ERROR:
+        raise RuntimeError(IMPORT_ERROR)
+    B, C, H, W = x.shape
+    T = iterations
+    gx, ga = torch.empty_like(x), torch.empty_like(affinity)
+    gq = empty_like_or_none(confidence)
+    # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
+    gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
+    check_int32(x, affinity, T)
+    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
+    first = FirstCall(ctx)
+    derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
+    has_sparse = int(sparse is not None)
+    dims = B * H * W
+    K = affinity.shape[1]
+    # hist[t] = dL/dS_{t+1} for t < T-1; dL/dS_T is grad_out itself, read in place (one
+    # (B,C,H,W) plane per call less at the peak than a copy, unless grad_out was not contiguous
+    # and BackendOps made a contiguous copy). The sweep fills hist from the last step down, and step 0 writes
+    # dL/dS_0 into grad_x.
+    hist = x.new_empty((T - 1, B, C, H, W)) if T > 1 else None
+    wcp = x.new_empty((B, 1, H, W))
+    geometry = dict(H=H, W=W, K=K, d=dilation, derived=derived)
+
+    def launches(st) -> None:
+        ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
+        step = ctx.recorded("backward_step", dims)
+        step.set(wcp=wcp, aff=affinity, conf=confidence, sw=sparse_weight, B=B, C=C, derived=derived, current=current,
+                 has_conf=has_conf, H=H, W=W, K=K, d=dilation)
+        set_step = step.setter("gin", "gin_slot", "gout", "gout_slot", "do_blend")
+        for t in range(T - 1, -1, -1):
+            gin, gin_slot = (grad_out, 0) if t == T - 1 else (hist, t)
+            gout, slot = (gx, 0) if t == 0 else (hist, t - 1)
+            set_step(gin, gin_slot, gout, slot, int(has_sparse and (inject == "after" or t + 1 < T)))
+            step.launch(st)
+        ctx.launch("accumulate", dims, st, states=states, hist=hist, grad_out=grad_out, x=x, aff=affinity,
+                   conf=confidence, sparse=sparse, sw=sparse_weight, wcp=wcp, grad_x=gx, grad_aff=ga, grad_sparse=gs,
+                   grad_sw=gsw, T=T, B=B, C=C, has_sparse=has_sparse, sparse_grads=int(gs is not None),
+                   inject_after=int(inject == "after"), current=current, has_conf=has_conf, **geometry)
+        if has_conf:
+            ctx.launch("confidence_grad", dims, st, aff=affinity, E=ga, grad_conf=gq, **geometry)
+            ctx.launch("apply_confidence", dims, st, grad_aff=ga, conf=confidence, **geometry)
+
+    run_chain(x, ("backward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject,
+                  gs is not None),
+              tuple(address(t) for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs,
+                                         gsw, hist, wcp)), launches)
+    first.done()
+    return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+
+
+OPS = register(DILATED, "warp", _forward, _backward, check_dilated_call)

@@ -1,0 +1,55 @@
+"""A generic folder of RGB images and depth maps: ``root/rgb/*`` and ``root/depth/*`` (integer
+depth images with ``depth_scale`` units per metre, or .npy metres), paired by the last number in
+each file name (``rgb_00050.jpg`` with ``sync_depth_00050.png``), else by sorted order."""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Union
+
+from ...completion.depth_io import read_depth, read_rgb
+from .frames import DepthFrames
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".npy")
+
+
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _number(p: Path):
+    found = re.findall(r"\d+", p.stem)
+    return int(found[-1]) if found else None
+
+
+class RGBDFolder(DepthFrames):
+    """Args: ``root`` with ``rgb/`` and ``depth/``; ``depth_scale`` (1000: mm); the rest as
+    :class:`DepthFrames` (no crop by default)."""
+
+    def __init__(self, root: Union[str, os.PathLike], *, depth_scale: Union[str, float] = 1000.0, **kwargs):
+        super().__init__(**kwargs)
+        root = Path(root)
+        for sub in ("rgb", "depth"):
+            if not (root / sub).is_dir():
+                raise FileNotFoundError(f"folder dataset needs {str(root / sub)!r} (root/rgb and root/depth)")
+        rgbs, depths = _files(root / "rgb"), _files(root / "depth")
+        by_number = {_number(p): p for p in depths}
+        if all(_number(p) is not None for p in rgbs) and len(by_number) == len(depths) and all(_number(p) in by_number for p in rgbs):
+            self.pairs = [(p, by_number[_number(p)]) for p in rgbs]
+        elif len(rgbs) == len(depths):
+            self.pairs = list(zip(rgbs, depths))
+        else:
+            raise ValueError(f"{root}: cannot pair {len(rgbs)} images with {len(depths)} depth maps "
+                             "(neither by the number in their names nor one to one)")
+        if not self.pairs:
+            raise FileNotFoundError(f"no images under {str(root / 'rgb')!r}")
+        self.depth_scale = depth_scale
+        self.names = [str(d) for _, d in self.pairs]
+
+    def load(self, index: int):
+        rgb_path, depth_path = self.pairs[index]
+        rgb, gt = read_rgb(rgb_path), read_depth(depth_path, self.depth_scale)
+        if gt.shape != rgb.shape[:2]:
+            raise ValueError(f"{depth_path.name} is {gt.shape[1]}x{gt.shape[0]} but {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}")
+        return rgb, gt, None
