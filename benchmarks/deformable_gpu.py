@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops import deformable_propagate, reference  # noqa: E402
 from sspn_ops.bench.harness import captured, cuda_event_times, one_line  # noqa: E402
-from sspn_ops.cli.main import csv_choices  # noqa: E402
+from sspn_ops.bench.arguments import csv_choices  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.

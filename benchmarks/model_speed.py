@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops.bench.harness import captured, machine_description, one_line, sync, wall_times  # noqa: E402
-from sspn_ops.cli.main import csv_choices  # noqa: E402
+from sspn_ops.bench.arguments import csv_choices  # noqa: E402
 from sspn_ops.bench.memory import peak_memory  # noqa: E402
 from sspn_ops.models import MODELS, build_model  # noqa: E402
 from sspn_ops.training.loop import train_step  # noqa: E402

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -33,13 +34,11 @@ def main() -> int:
     if not files:
         print(f"no NYUv2 .h5 frames under {SHARED}", file=sys.stderr)
         return 2
-    sys.path.insert(0, str(ROOT))
-    from sspn_ops.cli.main import main as cli
-
-    rc = cli(["train", "--model", args.model, "--train", *map(str, files), "--crop", "416,544", "--size", args.size,
+    # The command a user runs, in a process of its own (the benchmarks never import the CLI).
+    rc = subprocess.call([sys.executable, "-m", "sspn_ops", "train", "--model", args.model, "--train", *map(str, files), "--crop", "416,544", "--size", args.size,
               "--sampling", "keypoint", "--no-augment", "--repeat", "30", "--batch-size", "4",
               "--epochs", str(-(-args.steps // 30)), "--max-steps", str(args.steps), "--device", args.device,
-              "--out", args.out])
+              "--out", str(Path(args.out).resolve())], cwd=ROOT)
     if rc:
         return rc
     with open(Path(args.out) / "train_log.csv") as f:

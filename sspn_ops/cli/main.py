@@ -6,6 +6,7 @@ import json
 import sys
 from typing import Optional, Sequence
 
+from ..bench.arguments import csv_choices
 from ..bench.workloads import WORKLOADS
 
 
@@ -17,18 +18,6 @@ def _positive(value: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
     return v
-
-
-def csv_choices(choices: Sequence[str], what: str):
-    """An argparse type: a comma list of names from `choices` (in the order given)."""
-    def parse(value: str) -> list[str]:
-        items = [v.strip() for v in value.split(",") if v.strip()]
-        bad = [v for v in items if v not in choices]
-        if bad or not items:
-            raise argparse.ArgumentTypeError(f"unknown {what} {bad or value!r}; choose from {', '.join(choices)}")
-        return items
-
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
