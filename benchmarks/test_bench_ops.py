@@ -54,7 +54,7 @@ def test_propagation(benchmark, bench_config, workload, mode, impl):
 @pytest.mark.parametrize("name", list(call_table(torch.device("cpu"), "forward")))
 def test_call_cost(benchmark, bench_config, mode, name):
     """The fixed cost of a call: a tiny input (8x8 on the CPU, 64x64 on CUDA), F.conv2d in the
-    same group as the yardstick (sspn_ops/call_cost.py)."""
+    same group as the yardstick (sspn_ops/bench/call_cost.py)."""
     device = bench_config["device"]
     fn = call_table(device, mode)[name]
 

@@ -8,7 +8,7 @@ SOURCES = [p for pattern in ("sspn_ops/**/*.py", "csrc/**/*", "python/*.cpp", "t
                              "benchmarks/NOTES.md", "setup.py", "pyproject.toml")
            for p in ROOT.glob(pattern) if p.is_file() and p.name != Path(__file__).name]
 DOC = re.compile(r"\b(README|docs/[\w-]+\.md|benchmarks/NOTES\.md)(?:\.md)?(?:,\s*\"([^\"]+)\")?")
-PATH = re.compile(r"\b((?:docs|benchmarks/results)/[\w.\-/]+\.(?:md|txt|json|png))")
+PATH = re.compile(r"(?<![\w/.])((?:docs|benchmarks|sspn_ops|csrc|tests|scripts|python)/[\w.\-/]*\w\.(?:md|txt|json|png|py|sh|cpp|h))\b")
 
 
 def _headings(path: Path) -> set[str]:
