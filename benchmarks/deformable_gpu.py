@@ -152,7 +152,7 @@ def set_launch_shape(ap, text):
     block, blocks = int(parts[0]), int(parts[1])
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_deformable_{text}"
     dk.BLOCK = block
-    dk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **dk._OPTIONS)
+    dk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **dk.OPTIONS)
     dk.kernels.cache_clear()
     print(f"warp kernels built with {block} threads x {blocks} blocks per multiprocessor", flush=True)
 

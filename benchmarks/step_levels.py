@@ -94,8 +94,8 @@ def child(variant: str) -> None:
 
     wk.FORWARD_PIXELS = int(pixels or 1)
     wk.BLOCK = block
-    wk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **wk._OPTIONS)
-    wk.HEAVY_KERNEL = wp.kernel(launch_bounds=(block, max(1, blocks // 2)), **wk._OPTIONS)
+    wk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **wk.OPTIONS)
+    wk.HEAVY_KERNEL = wp.kernel(launch_bounds=(block, max(1, blocks // 2)), **wk.OPTIONS)
     rows = measure(lambda *a, **k: dilated_propagate(*a, backend="warp", **k))
     print("ROWS" + json.dumps(rows))
 

@@ -1,4 +1,4 @@
-"""warp_launch.py: recorded launches with parameters set by name, and the forward step's
+"""backends/warp/launcher.py: recorded launches with parameters set by name, and the forward step's
 pixels-per-thread variants, on Warp's CPU device (the CUDA runs are in test_cuda.py)."""
 import pytest
 import torch
@@ -18,7 +18,8 @@ def fresh_kernels():
     from sspn_ops.backends.warp import launcher as warp_launch
 
     def forget():
-        warp_kernels.kernels.cache_clear()
+        for built in (warp_kernels.kernels, warp_kernels.forward_kernels, warp_kernels.backward_kernels):
+            built.cache_clear()
         warp_launch._CONTEXTS.clear()
         warp_launch.clear_recorded()
 

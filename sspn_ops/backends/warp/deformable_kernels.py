@@ -22,10 +22,10 @@ import warp as wp
 from .dilated_kernels import pixel_of
 
 BLOCK = 256
-_OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
+OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
 # At most 128 registers: at 64 (256x4) the forward step spilled 120 bytes, and on an H100 it ran
 # 14-16% slower than at 256x2 (benchmarks/NOTES.md, the deformable runs); the backward the same.
-KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **_OPTIONS)
+KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)
 
 
 @functools.lru_cache(maxsize=None)

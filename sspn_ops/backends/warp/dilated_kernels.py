@@ -67,9 +67,9 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
 # the gathers: Warp's default (no bound) let nvcc take 126 registers for the forward step, 25%
 # occupancy, and the step ran at 15% of the memory bandwidth (Nsight Compute, H100). The
 # grid-stride loop is dropped (one pixel per thread) and neighbour loops up to k=7 unrolled.
-_OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
-KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **_OPTIONS)  # <= 64 registers
-HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **_OPTIONS)  # <= 128: per-pixel accumulators
+OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
+KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **OPTIONS)  # <= 64 registers
+HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)  # <= 128: per-pixel accumulators
 # Pixels per thread of the forward step: thread t computes pixels t, t + s, t + 2s, ... (s the
 # launch size, so each of its loads stays coalesced across the warp), with more independent
 # loads in flight per thread. A compile-time constant (benchmarks/step_levels.py varies it).
@@ -86,12 +86,16 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     branch that every thread takes alike; making them constants too multiplied the modules to
     build (48 configurations) for no measurable gain on an H100.
     """
+    return {**forward_kernels(dtype, k, zeros), **backward_kernels(dtype, k, zeros)}
+
+
+@functools.lru_cache(maxsize=None)
+def forward_kernels(dtype, k: int, zeros: int) -> dict:
+    """A step of the forward (``forward_step``) and the blend before the first (``blend``)."""
     kk = k * k
     NB = kk - 1
     half = k // 2
     centre = kk // 2
-    vecN = wp.types.vector(length=NB, dtype=dtype)
-    ivecN = wp.types.vector(length=NB, dtype=wp.int32)
 
     @KERNEL
     def blend(x: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
@@ -165,6 +169,22 @@ def kernels(dtype, k: int, zeros: int) -> dict:
         for j in range(pixels):
             forward_pixel(S, s_slot, x0, aff, conf, sparse, sw, out, o_slot, B, C, H, W, K, d, do_blend, derived,
                           current, has_conf, wp.min(tid + j * stride, last))
+
+    return {"blend": blend, "forward_step": forward_step}
+
+
+@functools.lru_cache(maxsize=None)
+def backward_kernels(dtype, k: int, zeros: int) -> dict:
+    """The backward: the centre weights, one gather step per forward step (``backward_step``),
+    the sweep over all steps that sums the parameter gradients (``accumulate``), and the
+    confidence's gradient and its product into the affinity's (``confidence_grad``,
+    ``apply_confidence``)."""
+    kk = k * k
+    NB = kk - 1
+    half = k // 2
+    centre = kk // 2
+    vecN = wp.types.vector(length=NB, dtype=dtype)
+    ivecN = wp.types.vector(length=NB, dtype=wp.int32)
 
     @KERNEL
     def centre_weight(aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), wc_out: wp.array(dtype=dtype),
@@ -388,8 +408,6 @@ def kernels(dtype, k: int, zeros: int) -> dict:
             grad_aff[i] = grad_aff[i] * q
 
     return {
-        "blend": blend,
-        "forward_step": forward_step,
         "centre_weight": centre_weight,
         "backward_step": backward_step,
         "accumulate": accumulate,
