@@ -9,7 +9,11 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 
-add_library(sspn_kernels STATIC csrc/propagate.cpp csrc/deformable.cpp csrc/parallel_for.cpp csrc/workspace.cpp)
+add_library(sspn_kernels STATIC
+  csrc/common/parallel_for.cpp
+  csrc/common/workspace.cpp
+  csrc/propagate.cpp
+  csrc/deformable/deformable.cpp)
 target_include_directories(sspn_kernels PUBLIC csrc)
 target_compile_options(sspn_kernels PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -fno-math-errno -Wno-psabi>)
 set_target_properties(sspn_kernels PROPERTIES POSITION_INDEPENDENT_CODE ON)

@@ -13,14 +13,20 @@ from setuptools import setup
 compile_args = [] if sys.platform == "win32" else ["-O3", "-fno-math-errno", "-Wno-psabi"]
 link_args = []
 # OpenMP on Linux, where torch's own libgomp.so.1 is what the loader binds us to (README,
-# "Threads"); elsewhere the std::thread pool in csrc/parallel_for.cpp.
+# "Threads"); elsewhere the std::thread pool in csrc/common/parallel_for.cpp.
 if sys.platform.startswith("linux"):
     compile_args.append("-fopenmp")
     link_args.append("-fopenmp")
 
 ext = Pybind11Extension(
     "sspn_ops._C",
-    sources=["python/bindings.cpp", "csrc/propagate.cpp", "csrc/parallel_for.cpp", "csrc/workspace.cpp", "csrc/deformable.cpp"],
+    sources=[
+        "python/bindings.cpp",
+        "csrc/common/parallel_for.cpp",
+        "csrc/common/workspace.cpp",
+        "csrc/propagate.cpp",
+        "csrc/deformable/deformable.cpp",
+    ],
     include_dirs=["csrc"],
     cxx_std=17,
     extra_compile_args=compile_args,

@@ -10,15 +10,15 @@
 // in a fixed order, so results are bit-identical for any thread count. The backward is in
 // gather form: pixel j collects from the pixels i that read it, instead of i scattering into j,
 // so it needs no atomics.
-#include "propagate.h"
+#include "propagate/propagate.h"
 
 #include <algorithm>
 #include <cstring>
 #include <memory>
 #include <vector>
 
-#include "parallel_for.h"
-#include "workspace.h"
+#include "common/parallel_for.h"
+#include "common/workspace.h"
 
 namespace sspn {
 namespace {

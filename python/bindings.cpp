@@ -13,10 +13,10 @@
 #include <thread>
 #include <vector>
 
-#include "parallel_for.h"
-#include "deformable.h"
-#include "propagate.h"
-#include "workspace.h"
+#include "common/parallel_for.h"
+#include "deformable/deformable.h"
+#include "propagate/propagate.h"
+#include "common/workspace.h"
 
 namespace py = pybind11;
 

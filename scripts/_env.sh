@@ -28,7 +28,12 @@ fi
 # shellcheck disable=SC2086  # SSPN_EXTRA is a list of requirements
 pip_install setuptools wheel "pybind11>=2.12" "numpy>=1.22" "tqdm>=4.60" ${SSPN_EXTRA:-}
 stamp="$VENV/.sspn_ops_build"
-sources="$(cd "$ROOT" && cat setup.py pyproject.toml csrc/* python/* | cksum)"
+# Everything the build reads: every file under csrc/ and python/, by path in a fixed (C-locale)
+# order, each name hashed with its contents so that a move or rename rebuilds too.
+sources="$(cd "$ROOT" && {
+  cat setup.py pyproject.toml
+  find csrc python -type f | LC_ALL=C sort | while IFS= read -r f; do echo "$f"; cat "$f"; done
+} | cksum)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$sources" ] || ! "$PY" -c "import sspn_ops._C" 2>/dev/null; then
   echo "[sspn_ops] building the extension" >&2
   (cd "$ROOT" && pip_install --no-build-isolation --no-deps -e .)

@@ -30,7 +30,7 @@ def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
-MAX_KERNEL_SIZE = 15  # csrc/propagate.h kMaxKernel
+MAX_KERNEL_SIZE = 15  # csrc/propagate/propagate.h kMaxKernel
 
 
 def check_kernel_size(kernel_size: object) -> None:

@@ -2,7 +2,7 @@
 
 The kernels get the tensors' addresses (their shapes and dtypes checked by contract.py, made
 contiguous by custom_op.BackendOps), release the GIL, and run on
-``torch.get_num_threads()`` threads of torch's own OpenMP runtime (csrc/parallel_for.h).
+``torch.get_num_threads()`` threads of torch's own OpenMP runtime (csrc/common/parallel_for.h).
 """
 from __future__ import annotations
 

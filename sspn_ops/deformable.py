@@ -1,6 +1,6 @@
 """``deformable_propagate``: NLSPN-style propagation at learned offsets.
 
-Backends: ``cpu`` (csrc/deformable.cpp), ``warp`` (deformable_warp.py: CUDA, and Warp's CPU
+Backends: ``cpu`` (csrc/deformable/deformable.cpp), ``warp`` (deformable_warp.py: CUDA, and Warp's CPU
 device for tests) and ``reference``.
 """
 from __future__ import annotations

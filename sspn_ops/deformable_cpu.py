@@ -1,4 +1,4 @@
-"""The ``cpu`` backend of ``deformable_propagate``: csrc/deformable.cpp, registered by
+"""The ``cpu`` backend of ``deformable_propagate``: csrc/deformable/deformable.cpp, registered by
 custom_op.register like every backend's."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""NVIDIA Warp kernels of deformable propagation (the maths of csrc/deformable.cpp).
+"""NVIDIA Warp kernels of deformable propagation (the maths of csrc/deformable/deformable.cpp).
 
 The forward is a gather (one thread per pixel). The gradient with respect to the propagated
 state is a scatter to the bilinear corners of every sample. By default `param_grad` does it

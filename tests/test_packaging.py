@@ -24,7 +24,7 @@ def test_sdist_builds_a_wheel_that_imports_and_runs(tmp_path):
     (sdist,) = tmp_path.glob("sspn_ops-*.tar.gz")
     with tarfile.open(sdist) as tar:
         names = tar.getnames()
-    for needed in ("csrc/propagate.h", "csrc/deformable.h", "python/bindings.cpp", "LICENSE", "sspn_ops/py.typed"):
+    for needed in ("csrc/propagate/propagate.h", "csrc/deformable/deformable.h", "python/bindings.cpp", "LICENSE", "sspn_ops/py.typed"):
         assert any(n.endswith(needed) for n in names), f"{needed} is not in the sdist"
     _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-build-isolation", "--no-deps", str(sdist), "-w",
           str(tmp_path / "wheel")])

@@ -5,7 +5,7 @@
 #include <random>
 #include <vector>
 
-#include "propagate.h"
+#include "propagate/propagate.h"
 
 namespace {
 

@@ -1,4 +1,4 @@
-// Row parallelism for the kernels in this folder.
+// Row parallelism for the kernels of csrc/ (propagate/ and deformable/).
 //
 // Built with OpenMP (the default on Linux), the work goes to the OpenMP runtime that torch has
 // already loaded (see parallel_for.cpp for why that is torch's own). Without OpenMP, or with

@@ -1,4 +1,4 @@
-#include "deformable.h"
+#include "deformable/deformable.h"
 
 #include <algorithm>
 #include <cmath>
@@ -6,8 +6,8 @@
 #include <memory>
 #include <vector>
 
-#include "parallel_for.h"
-#include "workspace.h"
+#include "common/parallel_for.h"
+#include "common/workspace.h"
 
 namespace sspn {
 namespace {
