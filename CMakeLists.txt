@@ -12,7 +12,9 @@ endif()
 add_library(sspn_kernels STATIC
   csrc/common/parallel_for.cpp
   csrc/common/workspace.cpp
-  csrc/propagate.cpp
+  csrc/propagate/config.cpp
+  csrc/propagate/forward.cpp
+  csrc/propagate/backward.cpp
   csrc/deformable/deformable.cpp)
 target_include_directories(sspn_kernels PUBLIC csrc)
 target_compile_options(sspn_kernels PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -fno-math-errno -Wno-psabi>)

@@ -1,11 +1,11 @@
-"""NVIDIA Warp kernels of dilated propagation (the same maths as csrc/propagate.cpp).
+"""NVIDIA Warp kernels of dilated propagation (the same maths as csrc/propagate/).
 
 One thread per pixel, all channels in the thread. Arrays are flat (1-D views of contiguous
 NCHW tensors) indexed with 32-bit offsets: Warp's 4-D indexing computes a 64-bit byte offset
 from four strides on every access, which the neighbour loops do two dozen times per pixel.
 Kernels are built per (float type, kernel size, padding) on first use, never at import, and
 Warp's kernel cache keeps the compiled modules across processes. Notation as in
-csrc/propagate.cpp: S_t the state step t reads, w_n the weight of neighbour n (affinity times
+csrc/propagate/forward.cpp: S_t the state step t reads, w_n the weight of neighbour n (affinity times
 the confidence at the neighbour), w_c the centre weight.
 
 Flags are ints (0/1): Warp kernels take no Python bools. Absent optional inputs are passed as
@@ -48,7 +48,7 @@ def clampi(v: int, n: int) -> int:
 
 @wp.func
 def sources_lo(j: int, off: int, n: int, zeros: int) -> int:
-    """First source index i with (clamped) i + off == j; see sources_of in csrc/propagate.cpp."""
+    """First source index i with (clamped) i + off == j; see sources_of in csrc/propagate/backward.cpp."""
     lo = j - off
     if zeros == 0 and j == 0:
         lo = 0

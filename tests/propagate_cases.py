@@ -90,7 +90,7 @@ def _option_cases() -> list[Case]:
 
 OPTION_CASES = _option_cases()
 
-# Larger images where several steps are fused per sweep and bands meet (csrc/propagate.cpp).
+# Larger images where several steps are fused per sweep and bands meet (csrc/propagate/schedule.h).
 FUSED_CASES = [
     Case(kernel_size=3, dilation=1, iterations=8, channels=1, batch=1, height=64, width=40),
     Case(kernel_size=3, dilation=2, iterations=7, channels=2, batch=3, height=50, width=21, centre_given=True, center="initial", padding="replicate", inject="before"),

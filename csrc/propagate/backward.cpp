@@ -1,15 +1,8 @@
-// Forward and backward of dilated propagation. The maths is in docs/design.md, "The op"; the notation here:
-//
-//   S_t      the state step t reads (S_0 = x, or blend(x) with inject=before)
-//   w_n(i)   affinity_n(i) * q(nb_n(i)), the weight pixel i takes from neighbour n
-//   w_c(i)   1 - sum_n w_n(i) (derived centre) or affinity_centre(i)
-//   x'_t(i)  w_c(i) * Y(i) + sum_n w_n(i) * S_t(nb_n(i)),   Y = S_t (current) or x (initial)
-//   S_{t+1}  blend(x'_t) = sw*s + (1-sw)*x'_t when step t blends, else x'_t
-//
-// Every pass is a loop over image rows (b, r); a row of output is written by one thread only,
-// in a fixed order, so results are bit-identical for any thread count. The backward is in
-// gather form: pixel j collects from the pixels i that read it, instead of i scattering into j,
-// so it needs no atomics.
+// Backward of dilated propagation, in the notation of forward.cpp (docs/design.md, "The op").
+// Like the forward, every pass is a loop over image rows (b, r), a row of output written by one
+// thread only, in a fixed order, so results are bit-identical for any thread count. The backward
+// is in gather form: pixel j collects from the pixels i that read it, instead of i scattering
+// into j, so it needs no atomics.
 #include "propagate/propagate.h"
 
 #include <algorithm>
@@ -18,57 +11,15 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/simd.h"
 #include "common/workspace.h"
+#include "propagate/geometry.h"
+#include "propagate/interior.h"
+#include "propagate/schedule.h"
+#include "propagate/scratch.h"
 
 namespace sspn {
 namespace {
-
-struct Geometry {
-  int64_t B, C, H, W, P;  // P = H*W
-  int K;                  // affinity channels
-  int neighbours;         // k*k-1
-  bool derived_centre;
-  int centre_channel;     // valid when !derived_centre
-  std::vector<int> dy, dx, channel;  // per neighbour
-  bool zeros, current, confidence, sparse;
-  int iterations;
-  int kernel_size, dilation;
-
-  explicit Geometry(const PropagateConfig& cfg)
-      : B(cfg.batch), C(cfg.channels), H(cfg.height), W(cfg.width), P(cfg.height * cfg.width),
-        K(cfg.affinity_channels), iterations(cfg.iterations), kernel_size(cfg.kernel_size),
-        dilation(cfg.dilation) {
-    const int k = cfg.kernel_size, d = cfg.dilation, kk = k * k, c = kk / 2;
-    neighbours = kk - 1;
-    derived_centre = (K == kk - 1);
-    centre_channel = c;
-    for (int n = 0; n < neighbours; ++n) {
-      const int p = n < c ? n : n + 1;  // window position, row-major, centre skipped
-      dy.push_back((p / k - k / 2) * d);
-      dx.push_back((p % k - k / 2) * d);
-      channel.push_back(derived_centre ? n : p);
-    }
-    zeros = cfg.padding == Padding::Zeros;
-    current = cfg.center == Center::Current;
-    confidence = cfg.has_confidence;
-    sparse = cfg.has_sparse;
-  }
-
-  // Does step t blend its output with the sparse input?
-  bool blends(int t, Inject inject) const {
-    return sparse && (inject == Inject::After || t + 1 < iterations);
-  }
-};
-
-constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;
-
-inline int64_t clamp_index(int64_t v, int64_t n) { return v < 0 ? 0 : (v >= n ? n - 1 : v); }
-
-// Columns [lo, hi) are those whose neighbour col+dx lies inside [0, W).
-inline void inside_columns(int64_t W, int dx, int64_t& lo, int64_t& hi) {
-  lo = std::min<int64_t>(std::max<int64_t>(0, -dx), W);
-  hi = std::max<int64_t>(std::min<int64_t>(W, W - dx), lo);
-}
 
 // The source indices i in [0, N) whose neighbour at offset `off` is j: i + off == j with zero
 // padding; clamp(i + off) == j with replicate padding, where border pixels are read by a range
@@ -82,200 +33,6 @@ inline void sources_of(int64_t j, int off, int64_t N, bool zeros, int64_t& lo, i
   lo = std::max<int64_t>(lo, 0);
   hi = std::min<int64_t>(hi, N - 1);
 }
-
-// Per-thread scratch, one slot per use so that nested users do not share a buffer.
-enum Slot { kRings = 0, kRow = 1, kBackwardRow = 2, kGatherRows = 3 };
-template <typename T, int slot>
-std::vector<T>& scratch(size_t n) {
-  thread_local std::vector<T> buf;
-  if (buf.size() < n) buf.resize(n);
-  return buf;
-}
-
-// ---------------------------------------------------------------------------------------------
-// Wavefront groups. A pass over memory per iteration would read the affinity (K planes) once
-// per step; here each thread sweeps its band of rows once for m consecutive steps, step j
-// trailing step j-1 by the reach dd = d*(k//2) rows, so the affinity rows are still in L2 when
-// the later steps reach them and the intermediate states live in small ring buffers. A band's
-// edges recompute dd*(m-j) rows of its neighbours at step j (the halo) instead of waiting for
-// them: identical arithmetic, so results do not depend on the banding.
-
-// Rows of one state (C channels): either a full (C,H,W) slice or a ring of `ring_rows` rows.
-template <typename T>
-struct RowSource {
-  const T* full = nullptr;  // batch slice (C,H,W), or null for the ring
-  const T* ring = nullptr;  // (ring_rows, C, W)
-  int64_t ring_rows = 0, C = 0, P = 0, W = 0;
-  const T* row(int64_t ch, int64_t r) const {
-    return full ? full + ch * P + r * W : ring + ((r % ring_rows) * C + ch) * W;
-  }
-};
-
-struct Band {
-  int64_t b, r0, r1;  // batch index and own rows [r0, r1)
-};
-
-// Bands per image so that B*bands >= threads (every thread gets work when B is small).
-inline int64_t bands_per_image(int64_t B, int64_t H, int num_threads) {
-  const int64_t want = (std::max(num_threads, 1) + B - 1) / B;
-  return std::max<int64_t>(1, std::min<int64_t>(want, H));
-}
-
-// How many steps one sweep fuses: as many as keep the rows between the leading and trailing
-// step within ~1 MiB (a share of L2), and the halo under half a band.
-inline int group_steps(const Geometry& g, int64_t dd, int64_t band_rows, int remaining,
-                       size_t elem, int planes_per_row) {
-  if (dd == 0) return remaining;
-  const double row_bytes = static_cast<double>(g.W) * elem * planes_per_row;
-  const int64_t window = std::max<int64_t>(1, static_cast<int64_t>((1 << 20) / row_bytes));
-  int64_t m = 1 + (window - 1) / dd;
-  m = std::min<int64_t>(m, 1 + band_rows / (2 * dd));
-  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(m, remaining)));
-}
-
-// Sweeps band `band` through m levels. level_row(j, r, in, out, out_stride, own) computes row r
-// of level j (0-based) from level j-1 (`in`; level 0 reads `first`) into out[ch*out_stride+col].
-// Level m-1 writes own rows into `last` (batch slice, (C,H,W)); others into rings.
-template <typename T, typename LevelRow>
-void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T* first, T* last,
-                LevelRow&& level_row) {
-  const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
-  const int64_t ring_rows = 2 * dd + 1;
-  std::vector<T>& rings = scratch<T, kRings>(static_cast<size_t>(std::max(m - 1, 0) * ring_rows * C * W));
-  auto ring_of = [&](int j) { return rings.data() + j * ring_rows * C * W; };
-  const int64_t r_first = band.r0 - (m - 1) * dd, r_last = band.r1 - 1 + (m - 1) * dd;
-  for (int64_t R = r_first; R <= r_last; ++R) {
-    for (int j = 0; j < m; ++j) {
-      const int64_t r = R - j * dd;
-      const int64_t lo = std::max<int64_t>(0, band.r0 - (m - 1 - j) * dd);
-      const int64_t hi = std::min<int64_t>(H, band.r1 + (m - 1 - j) * dd);
-      if (r < lo || r >= hi) continue;
-      RowSource<T> in;
-      in.C = C, in.P = P, in.W = W, in.ring_rows = ring_rows;
-      if (j == 0) in.full = first;
-      else in.ring = ring_of(j - 1);
-      const bool own = r >= band.r0 && r < band.r1;
-      if (j == m - 1) level_row(j, r, in, last + r * W, P, own);
-      else level_row(j, r, in, ring_of(j) + (r % ring_rows) * C * W, W, own);
-    }
-  }
-}
-
-// Runs fn(band) for every band of every image, the bands spread over the threads.
-template <typename Fn>
-void for_each_band(const Geometry& g, int64_t bpi, int64_t band_rows, int num_threads, Fn&& fn) {
-  parallel_for(g.B * bpi, num_threads, [&](int64_t begin, int64_t end) {
-    for (int64_t item = begin; item < end; ++item) {
-      Band band{item / bpi, (item % bpi) * band_rows, 0};
-      band.r1 = std::min<int64_t>(g.H, band.r0 + band_rows);
-      if (band.r0 < band.r1) fn(band);
-    }
-  });
-}
-
-// The sizes of the fused groups that cover `steps` steps, in order.
-inline std::vector<int> plan_groups(const Geometry& g, int64_t dd, int64_t band_rows, int steps,
-                                    size_t elem, int planes) {
-  std::vector<int> out;
-  for (int done = 0; done < steps;) {
-    out.push_back(group_steps(g, dd, band_rows, steps - done, elem, planes));
-    done += out.back();
-  }
-  return out;
-}
-
-// ---------------------------------------------------------------------------------------------
-// The hot loop: columns whose every neighbour lies inside the row, a block of columns at a
-// time with the block's weight sum and accumulator held in registers across all neighbours
-// (streaming them through memory once per neighbour costs more than the arithmetic).
-// a[n], q[n], s[n] point at the row of neighbour n, already shifted by its dx, so that
-// element `col` is the value for output column `col`. q == nullptr: no confidence.
-// GCC/clang generic vectors: 64 bytes, lowered to whatever the target clone has (four SSE
-// registers by default, one AVX-512 register where available).
-template <typename T>
-struct Vec64 {
-  typedef T type __attribute__((vector_size(64)));
-  static constexpr int lanes = 64 / sizeof(T);
-};
-
-template <typename V, typename T>
-inline __attribute__((always_inline)) V load(const T* p) {
-  V v;
-  std::memcpy(&v, p, sizeof(V));
-  return v;
-}
-template <typename V, typename T>
-inline __attribute__((always_inline)) void store(T* p, const V& v) {
-  std::memcpy(p, &v, sizeof(V));
-}
-
-template <typename T, bool kConf, bool kSum, bool kAcc = true>
-inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a,
-                                                        const T* const* q, const T* const* s,
-                                                        int64_t c0, int64_t c1, T* wsum, T* acc) {
-  using V = typename Vec64<T>::type;
-  constexpr int L = Vec64<T>::lanes;
-  int64_t col = c0;
-  for (; col + 2 * L <= c1; col += 2 * L) {
-    V ws0 = {}, ws1 = {}, ac0 = {}, ac1 = {};
-    for (int n = 0; n < nb; ++n) {
-      V w0 = load<V>(a[n] + col), w1 = load<V>(a[n] + col + L);
-      if (kConf) {
-        w0 *= load<V>(q[n] + col);
-        w1 *= load<V>(q[n] + col + L);
-      }
-      if (kSum) {
-        ws0 += w0;
-        ws1 += w1;
-      }
-      if (kAcc) {
-        ac0 += w0 * load<V>(s[n] + col);
-        ac1 += w1 * load<V>(s[n] + col + L);
-      }
-    }
-    if (kSum) {
-      store(wsum + col, load<V>(wsum + col) + ws0);
-      store(wsum + col + L, load<V>(wsum + col + L) + ws1);
-    }
-    if (kAcc) {
-      store(acc + col, load<V>(acc + col) + ac0);
-      store(acc + col + L, load<V>(acc + col + L) + ac1);
-    }
-  }
-  for (; col < c1; ++col) {
-    T ws = 0, ac = 0;
-    for (int n = 0; n < nb; ++n) {
-      const T w = kConf ? a[n][col] * q[n][col] : a[n][col];
-      ws += w;
-      if (kAcc) ac += w * s[n][col];
-    }
-    if (kSum) wsum[col] += ws;
-    if (kAcc) acc[col] += ac;
-  }
-}
-
-// Compiled for several instruction sets, chosen at load time (GCC/clang function
-// multiversioning), so one portable build still runs AVX-512 or AVX2 where the CPU has them.
-#if defined(__x86_64__) && defined(__ELF__) && !defined(SSPN_NO_MULTIVERSION)
-#define SSPN_MULTIVERSION __attribute__((target_clones("avx512f", "avx2,fma", "default")))
-#else
-#define SSPN_MULTIVERSION
-#endif
-
-#define SSPN_INTERIOR(T, NAME)                                                                 \
-  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* q, const T* const* s, \
-                              int64_t c0, int64_t c1, T* wsum, T* acc, bool sum) {            \
-    if (q) {                                                                                   \
-      if (sum) interior_impl<T, true, true>(nb, a, q, s, c0, c1, wsum, acc);                   \
-      else interior_impl<T, true, false>(nb, a, q, s, c0, c1, wsum, acc);                      \
-    } else {                                                                                   \
-      if (sum) interior_impl<T, false, true>(nb, a, q, s, c0, c1, wsum, acc);                  \
-      else interior_impl<T, false, false>(nb, a, q, s, c0, c1, wsum, acc);                     \
-    }                                                                                          \
-  }
-SSPN_INTERIOR(float, interior_f32)
-SSPN_INTERIOR(double, interior_f64)
-#undef SSPN_INTERIOR
 
 // sum += sum_n a[n] * h[n] over columns [c0, c1): the backward's gather of dL/dS.
 #define SSPN_GATHER(T, NAME)                                                                   \
@@ -294,202 +51,6 @@ inline void gather(int nb, const double* const* a, const double* const* h, int64
                    int64_t c1, double* sum) {
   gather_f64(nb, a, h, c0, c1, sum);
 }
-
-inline void interior(int nb, const float* const* a, const float* const* q, const float* const* s,
-                     int64_t c0, int64_t c1, float* wsum, float* acc, bool sum) {
-  interior_f32(nb, a, q, s, c0, c1, wsum, acc, sum);
-}
-inline void interior(int nb, const double* const* a, const double* const* q,
-                     const double* const* s, int64_t c0, int64_t c1, double* wsum, double* acc,
-                     bool sum) {
-  interior_f64(nb, a, q, s, c0, c1, wsum, acc, sum);
-}
-
-// ---------------------------------------------------------------------------------------------
-// Forward row: out row r of x'_t (blended if `blend`) from the rows of S_t in `S`.
-template <typename T>
-void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int64_t r,
-                 const RowSource<T>& S, T* out, int64_t out_stride, bool blend) {
-  const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
-  std::vector<T>& tmp = scratch<T, kRow>(static_cast<size_t>(W * (C + 1)));
-  T* wsum = tmp.data();
-  T* acc = wsum + W;
-  std::fill(wsum, wsum + W, T(0));
-  std::fill(acc, acc + C * W, T(0));
-  const T* aff = buf.affinity + b * g.K * P;
-  const T* conf = buf.confidence ? buf.confidence + b * P : nullptr;
-  // Neighbours whose row is usable (inside, or clamped with replicate padding).
-  const T* an[kMaxNb];
-  const T* qn[kMaxNb];
-  const T* sn[kMaxNb];
-  int64_t rs_of[kMaxNb];
-  int dx_of[kMaxNb];
-  int nb = 0;
-  int64_t lo_all = 0, hi_all = W;
-  for (int n = 0; n < g.neighbours; ++n) {
-    const T* a = aff + g.channel[n] * P + r * W;
-    const int64_t rr = r + g.dy[n];
-    if ((rr < 0 || rr >= H) && g.zeros) {
-      // Outside: no value, but the weight stays unless the confidence (zero outside) drops it.
-      if (!conf)
-        for (int64_t col = 0; col < W; ++col) wsum[col] += a[col];
-      continue;
-    }
-    const int64_t rs = clamp_index(rr, H);
-    const int dx = g.dx[n];
-    int64_t lo, hi;
-    inside_columns(W, dx, lo, hi);
-    lo_all = std::max(lo_all, lo);
-    hi_all = std::min(hi_all, hi);
-    an[nb] = a;
-    qn[nb] = conf ? conf + rs * W + dx : nullptr;
-    rs_of[nb] = rs;
-    dx_of[nb] = dx;
-    ++nb;
-  }
-  if (hi_all < lo_all) hi_all = lo_all;
-  for (int64_t ch = 0; ch < C; ++ch) {
-    for (int i = 0; i < nb; ++i) sn[i] = S.row(ch, rs_of[i]) + dx_of[i];
-    interior(nb, an, conf ? qn : nullptr, sn, lo_all, hi_all, wsum, acc + ch * W, ch == 0);
-  }
-  // Columns near the left and right edges, where some neighbour falls outside.
-  auto edge = [&](int64_t col) {
-    for (int i = 0; i < nb; ++i) {
-      const int64_t cc = col + dx_of[i];
-      const bool inside = cc >= 0 && cc < W;
-      const T* q = conf ? conf + rs_of[i] * W : nullptr;
-      if (!inside && g.zeros) {
-        if (!q) wsum[col] += an[i][col];
-        continue;
-      }
-      const int64_t cs = clamp_index(cc, W);
-      const T w = an[i][col] * (q ? q[cs] : T(1));
-      wsum[col] += w;
-      for (int64_t ch = 0; ch < C; ++ch) acc[ch * W + col] += w * S.row(ch, rs_of[i])[cs];
-    }
-  };
-  for (int64_t col = 0; col < lo_all; ++col) edge(col);
-  for (int64_t col = hi_all; col < W; ++col) edge(col);
-
-  const T* ac = g.derived_centre ? nullptr : aff + g.centre_channel * P + r * W;
-  const T* sw = blend ? buf.sparse_weight + b * P + r * W : nullptr;
-  for (int64_t ch = 0; ch < C; ++ch) {
-    const T* y = g.current ? S.row(ch, r) : buf.x + (b * C + ch) * P + r * W;
-    const T* a = acc + ch * W;
-    T* dst = out + ch * out_stride;
-    if (ac) {
-      for (int64_t col = 0; col < W; ++col) dst[col] = ac[col] * y[col] + a[col];
-    } else {
-      for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - wsum[col]) * y[col] + a[col];
-    }
-    if (sw) {
-      const T* s = buf.sparse + (b * C + ch) * P + r * W;
-      for (int64_t col = 0; col < W; ++col) dst[col] = sw[col] * s[col] + (T(1) - sw[col]) * dst[col];
-    }
-  }
-}
-
-template <typename T>
-void blend_rows(const Geometry& g, const T* x, const T* sparse, const T* sw, T* out, int64_t begin,
-                int64_t end) {
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / g.H, r = row % g.H;
-    const T* w = sw + b * g.P + r * g.W;
-    for (int64_t ch = 0; ch < g.C; ++ch) {
-      const int64_t o = (b * g.C + ch) * g.P + r * g.W;
-      for (int64_t col = 0; col < g.W; ++col)
-        out[o + col] = w[col] * sparse[o + col] + (T(1) - w[col]) * x[o + col];
-    }
-  }
-}
-
-}  // namespace
-
-std::string validate(const PropagateConfig& cfg) {
-  if (cfg.batch < 0 || cfg.channels < 0 || cfg.height < 0 || cfg.width < 0)
-    return "shape must be non-negative";
-  if (cfg.kernel_size < 1 || cfg.kernel_size % 2 == 0 || cfg.kernel_size > kMaxKernel)
-    return "kernel_size must be odd and in [1, " + std::to_string(kMaxKernel) + "], got " +
-           std::to_string(cfg.kernel_size);
-  if (cfg.dilation < 1) return "dilation must be >= 1, got " + std::to_string(cfg.dilation);
-  if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
-  const int kk = cfg.kernel_size * cfg.kernel_size;
-  if (cfg.affinity_channels != kk - 1 && cfg.affinity_channels != kk)
-    return "affinity has " + std::to_string(cfg.affinity_channels) + " channels, expected " +
-           std::to_string(kk - 1) + " or " + std::to_string(kk);
-  return "";
-}
-
-int64_t state_elements(const PropagateConfig& cfg) {
-  return static_cast<int64_t>(cfg.iterations) * cfg.batch * cfg.channels * cfg.height * cfg.width;
-}
-
-template <typename T>
-void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf, int num_threads) {
-  const Geometry g(cfg);
-  const int64_t n = g.B * g.C * g.P, rows = g.B * g.H;
-  if (n == 0) return;
-  const int T_ = g.iterations;
-  if (T_ == 0) {
-    std::memcpy(buf.out, buf.x, sizeof(T) * n);
-    return;
-  }
-  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
-  // S_0 is x, or blend(x) with inject=before (then it needs a buffer of its own).
-  std::unique_ptr<Workspace> s0;
-  const T* S0 = buf.x;
-  if (g.sparse && cfg.inject == Inject::Before) {
-    T* dst = buf.states;
-    if (!dst) {
-      s0 = std::make_unique<Workspace>(sizeof(T) * n);
-      dst = static_cast<T*>(s0->data());
-    }
-    parallel_for(rows, num_threads, [&](int64_t b, int64_t e) {
-      blend_rows(g, buf.x, buf.sparse, buf.sparse_weight, dst, b, e);
-    });
-    S0 = dst;
-  } else if (buf.states) {
-    std::memcpy(buf.states, buf.x, sizeof(T) * n);
-    S0 = buf.states;
-  }
-  // Group boundaries: each group reads the state at its first step and writes the state after
-  // its last: into states[] when saving, else alternately into `out` and `spare`, arranged so
-  // that the last group writes `out` and no group writes the buffer it reads.
-  const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
-  const int64_t band_rows = (g.H + bpi - 1) / bpi;
-  const std::vector<int> groups =
-      plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
-  std::unique_ptr<Workspace> spare;
-  if (!buf.states && groups.size() > 1) spare = std::make_unique<Workspace>(sizeof(T) * n);
-  const T* S = S0;
-  int done = 0;
-  for (size_t gi = 0; gi < groups.size(); ++gi) {
-    const int m = groups[gi];
-    const int t_end = done + m;
-    T* dst;
-    if (t_end == T_) dst = buf.out;
-    else if (buf.states) dst = buf.states + t_end * n;
-    else dst = ((groups.size() - 1 - gi) % 2 == 0) ? buf.out : static_cast<T*>(spare->data());
-    const int t0 = done;
-    for_each_band(g, bpi, band_rows, num_threads, [&](const Band& band) {
-      const int64_t bo = band.b * g.C * g.P;
-      sweep_band<T>(g, band, m, dd, S + bo, dst + bo,
-                    [&](int j, int64_t r, const RowSource<T>& in, T* out, int64_t stride, bool own) {
-                      const int t = t0 + j;
-                      forward_row(g, buf, band.b, r, in, out, stride, g.blends(t, cfg.inject));
-                      // Intermediate states the backward needs: own rows only.
-                      if (buf.states && own && j + 1 < m) {
-                        for (int64_t ch = 0; ch < g.C; ++ch)
-                          std::copy(out + ch * stride, out + ch * stride + g.W,
-                                    buf.states + (t + 1) * n + bo + ch * g.P + r * g.W);
-                      }
-                    });
-    });
-    S = dst;
-    done = t_end;
-  }
-}
-namespace {
 
 // The weights of row r: w_n = a_n * q(nb_n) for every neighbour into wn (NB rows of W), and
 // w_c into wc. Iteration-independent, so the backward's final pass computes them once per row.
@@ -928,7 +489,8 @@ void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, cons
   }
 }
 
-// The two heavy backward loops, compiled per instruction set like `interior`.
+// The two heavy backward loops, compiled per instruction set like `gather` (and `interior` in
+// forward.cpp).
 #define SSPN_BACKWARD_CLONES(T, SUFFIX)                                                         \
   SSPN_MULTIVERSION void gather_row_##SUFFIX(const Geometry& g, const BackwardBuffers<T>& buf,  \
                                              const T* wc, int64_t b, int64_t r,                 \
@@ -1049,8 +611,6 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
                  [&](int64_t b, int64_t e) { confidence_grad_rows(g, buf, Ep, b, e); });
 }
 
-template void propagate_forward<float>(const PropagateConfig&, const ForwardBuffers<float>&, int);
-template void propagate_forward<double>(const PropagateConfig&, const ForwardBuffers<double>&, int);
 template void propagate_backward<float>(const PropagateConfig&, const BackwardBuffers<float>&, int);
 template void propagate_backward<double>(const PropagateConfig&, const BackwardBuffers<double>&,
                                          int);
