@@ -14,9 +14,9 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/workspace.h"
 #include "deformable/deformable.h"
 #include "propagate/propagate.h"
-#include "common/workspace.h"
 
 namespace py = pybind11;
 
@@ -48,22 +48,20 @@ std::string shape_str(const std::vector<py::ssize_t>& shape) {
 
 // Checks one buffer and returns its data pointer; `expected` is the exact shape.
 template <typename T>
-T* checked(const std::optional<py::array>& arr, const char* name,
-           const std::vector<py::ssize_t>& expected, bool writable, bool required) {
+T* checked(const std::optional<py::array>& arr, const char* name, const std::vector<py::ssize_t>& expected,
+           bool writable, bool required) {
   if (!arr.has_value() || arr->is_none()) {
     if (required) throw py::value_error(std::string(name) + " is required");
     return nullptr;
   }
   const py::array& a = *arr;
   if (!a.dtype().is(py::dtype::of<T>()))
-    throw py::type_error(std::string(name) + " has dtype " + std::string(py::str(a.dtype())) +
-                         ", expected " + std::string(py::str(py::dtype::of<T>())));
+    throw py::type_error(std::string(name) + " has dtype " + std::string(py::str(a.dtype())) + ", expected " +
+                         std::string(py::str(py::dtype::of<T>())));
   std::vector<py::ssize_t> shape(a.shape(), a.shape() + a.ndim());
   if (shape != expected)
-    throw py::value_error(std::string(name) + " has shape " + shape_str(shape) + ", expected " +
-                          shape_str(expected));
-  if (!(a.flags() & py::array::c_style))
-    throw py::value_error(std::string(name) + " must be C-contiguous");
+    throw py::value_error(std::string(name) + " has shape " + shape_str(shape) + ", expected " + shape_str(expected));
+  if (!(a.flags() & py::array::c_style)) throw py::value_error(std::string(name) + " must be C-contiguous");
   if (writable && !a.writeable()) throw py::value_error(std::string(name) + " must be writable");
   return static_cast<T*>(const_cast<void*>(a.data()));
 }
@@ -76,16 +74,21 @@ T* checked(const std::optional<py::array>& arr, const char* name,
 // validated. The NumPy entry points above remain for direct use.
 
 template <typename T>
-const T* cptr(std::uintptr_t p) { return reinterpret_cast<const T*>(p); }
+const T* cptr(std::uintptr_t p) {
+  return reinterpret_cast<const T*>(p);
+}
 template <typename T>
-T* mptr(std::uintptr_t p) { return reinterpret_cast<T*>(p); }
+T* mptr(std::uintptr_t p) {
+  return reinterpret_cast<T*>(p);
+}
 template <typename T>
-std::uintptr_t address_of(T* p) { return reinterpret_cast<std::uintptr_t>(p); }
+std::uintptr_t address_of(T* p) {
+  return reinterpret_cast<std::uintptr_t>(p);
+}
 
-sspn::PropagateConfig raw_config(int64_t B, int64_t C, int64_t H, int64_t W, int K, bool has_conf,
-                                 bool has_sparse, int kernel_size, int dilation, int iterations,
-                                 const std::string& center, const std::string& padding,
-                                 const std::string& inject) {
+sspn::PropagateConfig raw_config(int64_t B, int64_t C, int64_t H, int64_t W, int K, bool has_conf, bool has_sparse,
+                                 int kernel_size, int dilation, int iterations, const std::string& center,
+                                 const std::string& padding, const std::string& inject) {
   sspn::PropagateConfig cfg;
   cfg.batch = B;
   cfg.channels = C;
@@ -106,9 +109,8 @@ sspn::PropagateConfig raw_config(int64_t B, int64_t C, int64_t H, int64_t W, int
 }
 
 template <typename T>
-void forward_raw(const sspn::PropagateConfig& cfg, std::uintptr_t x, std::uintptr_t aff,
-                 std::uintptr_t conf, std::uintptr_t sparse, std::uintptr_t sw, std::uintptr_t out,
-                 std::uintptr_t states, int num_threads) {
+void forward_raw(const sspn::PropagateConfig& cfg, std::uintptr_t x, std::uintptr_t aff, std::uintptr_t conf,
+                 std::uintptr_t sparse, std::uintptr_t sw, std::uintptr_t out, std::uintptr_t states, int num_threads) {
   sspn::ForwardBuffers<T> buf;
   buf.x = cptr<T>(x);
   buf.affinity = cptr<T>(aff);
@@ -122,8 +124,7 @@ void forward_raw(const sspn::PropagateConfig& cfg, std::uintptr_t x, std::uintpt
 }
 
 template <typename T>
-void backward_raw(const sspn::PropagateConfig& cfg, const std::vector<std::uintptr_t>& p,
-                  int num_threads) {
+void backward_raw(const sspn::PropagateConfig& cfg, const std::vector<std::uintptr_t>& p, int num_threads) {
   sspn::BackwardBuffers<T> buf;
   buf.grad_out = cptr<T>(p[0]);
   buf.x = cptr<T>(p[1]);
@@ -141,9 +142,8 @@ void backward_raw(const sspn::PropagateConfig& cfg, const std::vector<std::uintp
   sspn::propagate_backward<T>(cfg, buf, num_threads);
 }
 
-sspn::DeformableConfig raw_deformable_config(int64_t B, int64_t C, int64_t H, int64_t W,
-                                             int kernel_size, int dilation, int iterations,
-                                             const std::string& inject, bool has_sparse) {
+sspn::DeformableConfig raw_deformable_config(int64_t B, int64_t C, int64_t H, int64_t W, int kernel_size, int dilation,
+                                             int iterations, const std::string& inject, bool has_sparse) {
   sspn::DeformableConfig cfg;
   cfg.batch = B;
   cfg.channels = C;
@@ -160,8 +160,7 @@ sspn::DeformableConfig raw_deformable_config(int64_t B, int64_t C, int64_t H, in
 }
 
 template <typename T>
-void deformable_forward_raw(const sspn::DeformableConfig& cfg, const std::vector<std::uintptr_t>& p,
-                            int num_threads) {
+void deformable_forward_raw(const sspn::DeformableConfig& cfg, const std::vector<std::uintptr_t>& p, int num_threads) {
   sspn::DeformableForward<T> buf;
   buf.x = cptr<T>(p[0]);
   buf.affinity = cptr<T>(p[1]);
@@ -175,8 +174,7 @@ void deformable_forward_raw(const sspn::DeformableConfig& cfg, const std::vector
 }
 
 template <typename T>
-void deformable_backward_raw(const sspn::DeformableConfig& cfg, const std::vector<std::uintptr_t>& p,
-                             int num_threads) {
+void deformable_backward_raw(const sspn::DeformableConfig& cfg, const std::vector<std::uintptr_t>& p, int num_threads) {
   sspn::DeformableBackward<T> buf;
   buf.grad_out = cptr<T>(p[0]);
   buf.x = cptr<T>(p[1]);
@@ -197,10 +195,8 @@ void deformable_backward_raw(const sspn::DeformableConfig& cfg, const std::vecto
 // Calls f(T{}) with T = double or float: the pointer entry points' one dtype switch.
 template <typename F>
 void with_precision(bool is_double, F&& f) {
-  if (is_double)
-    f(double{});
-  else
-    f(float{});
+  if (is_double) f(double{});
+  else f(float{});
 }
 
 // Absent buffers that a configuration requires would be null: refuse instead of crashing.
@@ -212,18 +208,14 @@ void require(std::uintptr_t p, const char* name) {
 // Every buffer checked (dtype, exact shape, C-contiguity, writability), then the pointer entry
 // points' functions above run the kernels.
 
-sspn::PropagateConfig make_config(const py::array& x, const py::array& affinity, bool has_conf,
-                                  bool has_sparse, int kernel_size, int dilation, int iterations,
-                                  const std::string& center, const std::string& padding,
-                                  const std::string& inject) {
-  if (x.ndim() != 4)
-    throw py::value_error("x must be 4-D (B,C,H,W), got " + std::to_string(x.ndim()) + "-D");
+sspn::PropagateConfig make_config(const py::array& x, const py::array& affinity, bool has_conf, bool has_sparse,
+                                  int kernel_size, int dilation, int iterations, const std::string& center,
+                                  const std::string& padding, const std::string& inject) {
+  if (x.ndim() != 4) throw py::value_error("x must be 4-D (B,C,H,W), got " + std::to_string(x.ndim()) + "-D");
   if (affinity.ndim() != 4)
-    throw py::value_error("affinity must be 4-D (B,K,H,W), got " +
-                          std::to_string(affinity.ndim()) + "-D");
-  return raw_config(x.shape(0), x.shape(1), x.shape(2), x.shape(3),
-                    static_cast<int>(affinity.shape(1)), has_conf, has_sparse, kernel_size, dilation,
-                    iterations, center, padding, inject);
+    throw py::value_error("affinity must be 4-D (B,K,H,W), got " + std::to_string(affinity.ndim()) + "-D");
+  return raw_config(x.shape(0), x.shape(1), x.shape(2), x.shape(3), static_cast<int>(affinity.shape(1)), has_conf,
+                    has_sparse, kernel_size, dilation, iterations, center, padding, inject);
 }
 
 using OptArray = std::optional<py::array>;
@@ -232,19 +224,17 @@ bool given(const OptArray& a) { return a.has_value() && !a->is_none(); }
 
 // Whether the call has sparse input; both halves of the pair or neither.
 bool sparse_given(const OptArray& sparse, const OptArray& sparse_weight) {
-  if (given(sparse) != given(sparse_weight))
-    throw py::value_error("sparse and sparse_weight must be given together");
+  if (given(sparse) != given(sparse_weight)) throw py::value_error("sparse and sparse_weight must be given together");
   return given(sparse);
 }
 
 template <typename T>
-void forward(const py::array& x, const py::array& affinity, const OptArray& confidence,
-             const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
-             const OptArray& states, int kernel_size, int dilation, int iterations,
-             const std::string& center, const std::string& padding, const std::string& inject,
+void forward(const py::array& x, const py::array& affinity, const OptArray& confidence, const OptArray& sparse,
+             const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size, int dilation,
+             int iterations, const std::string& center, const std::string& padding, const std::string& inject,
              int num_threads) {
-  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight),
-                               kernel_size, dilation, iterations, center, padding, inject);
+  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight), kernel_size,
+                               dilation, iterations, center, padding, inject);
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   forward_raw<T>(cfg, address_of(checked<T>(x, "x", {B, C, H, W}, false, true)),
                  address_of(checked<T>(affinity, "affinity", {B, cfg.affinity_channels, H, W}, false, true)),
@@ -252,20 +242,17 @@ void forward(const py::array& x, const py::array& affinity, const OptArray& conf
                  address_of(checked<T>(sparse, "sparse", {B, C, H, W}, false, false)),
                  address_of(checked<T>(sparse_weight, "sparse_weight", {B, 1, H, W}, false, false)),
                  address_of(checked<T>(out, "out", {B, C, H, W}, true, true)),
-                 address_of(checked<T>(states, "states", {iterations, B, C, H, W}, true, false)),
-                 num_threads);
+                 address_of(checked<T>(states, "states", {iterations, B, C, H, W}, true, false)), num_threads);
 }
 
 template <typename T>
-void backward(const py::array& grad_out, const py::array& x, const py::array& affinity,
-              const OptArray& confidence, const OptArray& sparse, const OptArray& sparse_weight,
-              const py::array& states, const py::array& grad_x, const py::array& grad_affinity,
-              const OptArray& grad_confidence, const OptArray& grad_sparse,
+void backward(const py::array& grad_out, const py::array& x, const py::array& affinity, const OptArray& confidence,
+              const OptArray& sparse, const OptArray& sparse_weight, const py::array& states, const py::array& grad_x,
+              const py::array& grad_affinity, const OptArray& grad_confidence, const OptArray& grad_sparse,
               const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
-              const std::string& center, const std::string& padding, const std::string& inject,
-              int num_threads) {
-  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight),
-                               kernel_size, dilation, iterations, center, padding, inject);
+              const std::string& center, const std::string& padding, const std::string& inject, int num_threads) {
+  const auto cfg = make_config(x, affinity, given(confidence), sparse_given(sparse, sparse_weight), kernel_size,
+                               dilation, iterations, center, padding, inject);
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t K = cfg.affinity_channels;
   backward_raw<T>(
@@ -287,42 +274,36 @@ void backward(const py::array& grad_out, const py::array& x, const py::array& af
 
 sspn::DeformableConfig deformable_config(const py::array& x, int kernel_size, int dilation, int iterations,
                                          const std::string& inject, bool has_sparse) {
-  if (x.ndim() != 4)
-    throw py::value_error("x must be 4-D (B,C,H,W), got " + std::to_string(x.ndim()) + "-D");
-  return raw_deformable_config(x.shape(0), x.shape(1), x.shape(2), x.shape(3), kernel_size,
-                               dilation, iterations, inject, has_sparse);
+  if (x.ndim() != 4) throw py::value_error("x must be 4-D (B,C,H,W), got " + std::to_string(x.ndim()) + "-D");
+  return raw_deformable_config(x.shape(0), x.shape(1), x.shape(2), x.shape(3), kernel_size, dilation, iterations,
+                               inject, has_sparse);
 }
 
 template <typename T>
-void deformable_forward(const py::array& x, const py::array& affinity, const py::array& offset,
-                        const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
-                        const OptArray& states, int kernel_size, int dilation, int iterations,
-                        const std::string& inject, int num_threads) {
-  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject,
-                                     sparse_given(sparse, sparse_weight));
+void deformable_forward(const py::array& x, const py::array& affinity, const py::array& offset, const OptArray& sparse,
+                        const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size,
+                        int dilation, int iterations, const std::string& inject, int num_threads) {
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, sparse_given(sparse, sparse_weight));
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t kk = kernel_size * kernel_size;
-  deformable_forward_raw<T>(
-      cfg,
-      {address_of(checked<T>(x, "x", {B, C, H, W}, false, true)),
-       address_of(checked<T>(affinity, "affinity", {B, kk, H, W}, false, true)),
-       address_of(checked<T>(offset, "offset", {B, 2 * kk, H, W}, false, true)),
-       address_of(checked<T>(sparse, "sparse", {B, C, H, W}, false, false)),
-       address_of(checked<T>(sparse_weight, "sparse_weight", {B, 1, H, W}, false, false)),
-       address_of(checked<T>(out, "out", {B, C, H, W}, true, true)),
-       address_of(checked<T>(states, "states", {2, iterations, B, C, H, W}, true, false))},
-      num_threads);
+  deformable_forward_raw<T>(cfg,
+                            {address_of(checked<T>(x, "x", {B, C, H, W}, false, true)),
+                             address_of(checked<T>(affinity, "affinity", {B, kk, H, W}, false, true)),
+                             address_of(checked<T>(offset, "offset", {B, 2 * kk, H, W}, false, true)),
+                             address_of(checked<T>(sparse, "sparse", {B, C, H, W}, false, false)),
+                             address_of(checked<T>(sparse_weight, "sparse_weight", {B, 1, H, W}, false, false)),
+                             address_of(checked<T>(out, "out", {B, C, H, W}, true, true)),
+                             address_of(checked<T>(states, "states", {2, iterations, B, C, H, W}, true, false))},
+                            num_threads);
 }
 
 template <typename T>
 void deformable_backward(const py::array& grad_out, const py::array& x, const py::array& affinity,
                          const py::array& offset, const OptArray& sparse, const OptArray& sparse_weight,
                          const py::array& states, const py::array& grad_x, const py::array& grad_affinity,
-                         const py::array& grad_offset, const OptArray& grad_sparse,
-                         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
-                         const std::string& inject, int num_threads) {
-  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject,
-                                     sparse_given(sparse, sparse_weight));
+                         const py::array& grad_offset, const OptArray& grad_sparse, const OptArray& grad_sparse_weight,
+                         int kernel_size, int dilation, int iterations, const std::string& inject, int num_threads) {
+  const auto cfg = deformable_config(x, kernel_size, dilation, iterations, inject, sparse_given(sparse, sparse_weight));
   const py::ssize_t B = cfg.batch, C = cfg.channels, H = cfg.height, W = cfg.width;
   const py::ssize_t kk = kernel_size * kernel_size;
   deformable_backward_raw<T>(
@@ -347,8 +328,7 @@ template <typename F32, typename F64>
 auto by_dtype(const py::array& x, F32 f32, F64 f64) {
   if (x.dtype().is(py::dtype::of<float>())) return f32();
   if (x.dtype().is(py::dtype::of<double>())) return f64();
-  throw py::type_error("x has dtype " + std::string(py::str(x.dtype())) +
-                       ", expected float32 or float64");
+  throw py::type_error("x has dtype " + std::string(py::str(x.dtype())) + ", expected float32 or float64");
 }
 
 }  // namespace
@@ -357,114 +337,102 @@ PYBIND11_MODULE(_C, m) {
   m.doc() = "sspn_ops fused CPU kernels (csrc/) on NumPy buffers";
   m.def(
       "forward",
-      [](const py::array& x, const py::array& affinity, const OptArray& confidence,
-         const OptArray& sparse, const OptArray& sparse_weight, const py::array& out,
-         const OptArray& states, int kernel_size, int dilation, int iterations,
-         const std::string& center, const std::string& padding, const std::string& inject,
+      [](const py::array& x, const py::array& affinity, const OptArray& confidence, const OptArray& sparse,
+         const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size, int dilation,
+         int iterations, const std::string& center, const std::string& padding, const std::string& inject,
          int num_threads) {
         by_dtype(
             x,
             [&] {
-              forward<float>(x, affinity, confidence, sparse, sparse_weight, out, states,
-                             kernel_size, dilation, iterations, center, padding, inject,
-                             num_threads);
+              forward<float>(x, affinity, confidence, sparse, sparse_weight, out, states, kernel_size, dilation,
+                             iterations, center, padding, inject, num_threads);
             },
             [&] {
-              forward<double>(x, affinity, confidence, sparse, sparse_weight, out, states,
-                              kernel_size, dilation, iterations, center, padding, inject,
-                              num_threads);
+              forward<double>(x, affinity, confidence, sparse, sparse_weight, out, states, kernel_size, dilation,
+                              iterations, center, padding, inject, num_threads);
             });
       },
-      py::arg("x"), py::arg("affinity"), py::arg("confidence"), py::arg("sparse"),
-      py::arg("sparse_weight"), py::arg("out"), py::arg("states"), py::arg("kernel_size"),
-      py::arg("dilation"), py::arg("iterations"), py::arg("center"), py::arg("padding"),
-      py::arg("inject"), py::arg("num_threads"),
+      py::arg("x"), py::arg("affinity"), py::arg("confidence"), py::arg("sparse"), py::arg("sparse_weight"),
+      py::arg("out"), py::arg("states"), py::arg("kernel_size"), py::arg("dilation"), py::arg("iterations"),
+      py::arg("center"), py::arg("padding"), py::arg("inject"), py::arg("num_threads"),
       "Forward propagation into `out`; `states` (iterations,B,C,H,W) or None receives the "
       "states the backward needs.");
   m.def(
       "backward",
-      [](const py::array& grad_out, const py::array& x, const py::array& affinity,
-         const OptArray& confidence, const OptArray& sparse, const OptArray& sparse_weight,
-         const py::array& states, const py::array& grad_x, const py::array& grad_affinity,
-         const OptArray& grad_confidence, const OptArray& grad_sparse,
-         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
-         const std::string& center, const std::string& padding, const std::string& inject,
-         int num_threads) {
+      [](const py::array& grad_out, const py::array& x, const py::array& affinity, const OptArray& confidence,
+         const OptArray& sparse, const OptArray& sparse_weight, const py::array& states, const py::array& grad_x,
+         const py::array& grad_affinity, const OptArray& grad_confidence, const OptArray& grad_sparse,
+         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations, const std::string& center,
+         const std::string& padding, const std::string& inject, int num_threads) {
         by_dtype(
             x,
             [&] {
-              backward<float>(grad_out, x, affinity, confidence, sparse, sparse_weight, states,
-                              grad_x, grad_affinity, grad_confidence, grad_sparse,
-                              grad_sparse_weight, kernel_size, dilation, iterations, center,
-                              padding, inject, num_threads);
+              backward<float>(grad_out, x, affinity, confidence, sparse, sparse_weight, states, grad_x, grad_affinity,
+                              grad_confidence, grad_sparse, grad_sparse_weight, kernel_size, dilation, iterations,
+                              center, padding, inject, num_threads);
             },
             [&] {
-              backward<double>(grad_out, x, affinity, confidence, sparse, sparse_weight, states,
-                               grad_x, grad_affinity, grad_confidence, grad_sparse,
-                               grad_sparse_weight, kernel_size, dilation, iterations, center,
-                               padding, inject, num_threads);
+              backward<double>(grad_out, x, affinity, confidence, sparse, sparse_weight, states, grad_x, grad_affinity,
+                               grad_confidence, grad_sparse, grad_sparse_weight, kernel_size, dilation, iterations,
+                               center, padding, inject, num_threads);
             });
       },
-      py::arg("grad_out"), py::arg("x"), py::arg("affinity"), py::arg("confidence"),
-      py::arg("sparse"), py::arg("sparse_weight"), py::arg("states"), py::arg("grad_x"),
-      py::arg("grad_affinity"), py::arg("grad_confidence"), py::arg("grad_sparse"),
-      py::arg("grad_sparse_weight"), py::arg("kernel_size"), py::arg("dilation"),
-      py::arg("iterations"), py::arg("center"), py::arg("padding"), py::arg("inject"),
+      py::arg("grad_out"), py::arg("x"), py::arg("affinity"), py::arg("confidence"), py::arg("sparse"),
+      py::arg("sparse_weight"), py::arg("states"), py::arg("grad_x"), py::arg("grad_affinity"),
+      py::arg("grad_confidence"), py::arg("grad_sparse"), py::arg("grad_sparse_weight"), py::arg("kernel_size"),
+      py::arg("dilation"), py::arg("iterations"), py::arg("center"), py::arg("padding"), py::arg("inject"),
       py::arg("num_threads"), "Backward of forward(); writes every grad_* buffer.");
   m.def(
       "deformable_forward",
       [](const py::array& x, const py::array& affinity, const py::array& offset, const OptArray& sparse,
-         const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size,
-         int dilation, int iterations, const std::string& inject, int num_threads) {
+         const OptArray& sparse_weight, const py::array& out, const OptArray& states, int kernel_size, int dilation,
+         int iterations, const std::string& inject, int num_threads) {
         by_dtype(
             x,
             [&] {
-              deformable_forward<float>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size,
-                                        dilation, iterations, inject, num_threads);
+              deformable_forward<float>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size, dilation,
+                                        iterations, inject, num_threads);
             },
             [&] {
-              deformable_forward<double>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size,
-                                         dilation, iterations, inject, num_threads);
+              deformable_forward<double>(x, affinity, offset, sparse, sparse_weight, out, states, kernel_size, dilation,
+                                         iterations, inject, num_threads);
             });
       },
-      py::arg("x"), py::arg("affinity"), py::arg("offset"), py::arg("sparse"), py::arg("sparse_weight"),
-      py::arg("out"), py::arg("states"), py::arg("kernel_size"), py::arg("dilation"), py::arg("iterations"),
-      py::arg("inject"), py::arg("num_threads"),
-      "deformable_propagate forward; states (2,iterations,B,C,H,W) or None for the backward.");
+      py::arg("x"), py::arg("affinity"), py::arg("offset"), py::arg("sparse"), py::arg("sparse_weight"), py::arg("out"),
+      py::arg("states"), py::arg("kernel_size"), py::arg("dilation"), py::arg("iterations"), py::arg("inject"),
+      py::arg("num_threads"), "deformable_propagate forward; states (2,iterations,B,C,H,W) or None for the backward.");
   m.def(
       "deformable_backward",
       [](const py::array& grad_out, const py::array& x, const py::array& affinity, const py::array& offset,
          const OptArray& sparse, const OptArray& sparse_weight, const py::array& states, const py::array& grad_x,
          const py::array& grad_affinity, const py::array& grad_offset, const OptArray& grad_sparse,
-         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations,
-         const std::string& inject, int num_threads) {
+         const OptArray& grad_sparse_weight, int kernel_size, int dilation, int iterations, const std::string& inject,
+         int num_threads) {
         by_dtype(
             x,
             [&] {
               deformable_backward<float>(grad_out, x, affinity, offset, sparse, sparse_weight, states, grad_x,
-                                         grad_affinity, grad_offset, grad_sparse, grad_sparse_weight,
-                                         kernel_size, dilation, iterations, inject, num_threads);
+                                         grad_affinity, grad_offset, grad_sparse, grad_sparse_weight, kernel_size,
+                                         dilation, iterations, inject, num_threads);
             },
             [&] {
               deformable_backward<double>(grad_out, x, affinity, offset, sparse, sparse_weight, states, grad_x,
-                                          grad_affinity, grad_offset, grad_sparse, grad_sparse_weight,
-                                          kernel_size, dilation, iterations, inject, num_threads);
+                                          grad_affinity, grad_offset, grad_sparse, grad_sparse_weight, kernel_size,
+                                          dilation, iterations, inject, num_threads);
             });
       },
       py::arg("grad_out"), py::arg("x"), py::arg("affinity"), py::arg("offset"), py::arg("sparse"),
-      py::arg("sparse_weight"), py::arg("states"), py::arg("grad_x"), py::arg("grad_affinity"),
-      py::arg("grad_offset"), py::arg("grad_sparse"), py::arg("grad_sparse_weight"), py::arg("kernel_size"),
-      py::arg("dilation"), py::arg("iterations"), py::arg("inject"), py::arg("num_threads"),
-      "Backward of deformable_forward.");
+      py::arg("sparse_weight"), py::arg("states"), py::arg("grad_x"), py::arg("grad_affinity"), py::arg("grad_offset"),
+      py::arg("grad_sparse"), py::arg("grad_sparse_weight"), py::arg("kernel_size"), py::arg("dilation"),
+      py::arg("iterations"), py::arg("inject"), py::arg("num_threads"), "Backward of deformable_forward.");
   m.def(
       "forward_ptr",
-      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, int K, std::uintptr_t x,
-         std::uintptr_t aff, std::uintptr_t conf, std::uintptr_t sparse, std::uintptr_t sw,
-         std::uintptr_t out, std::uintptr_t states, int kernel_size, int dilation, int iterations,
-         const std::string& center, const std::string& padding, const std::string& inject,
-         int num_threads) {
-        const auto cfg = raw_config(B, C, H, W, K, conf != 0, sparse != 0, kernel_size, dilation,
-                                    iterations, center, padding, inject);
+      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, int K, std::uintptr_t x, std::uintptr_t aff,
+         std::uintptr_t conf, std::uintptr_t sparse, std::uintptr_t sw, std::uintptr_t out, std::uintptr_t states,
+         int kernel_size, int dilation, int iterations, const std::string& center, const std::string& padding,
+         const std::string& inject, int num_threads) {
+        const auto cfg = raw_config(B, C, H, W, K, conf != 0, sparse != 0, kernel_size, dilation, iterations, center,
+                                    padding, inject);
         require(x, "x");
         require(aff, "affinity");
         require(out, "out");
@@ -476,15 +444,14 @@ PYBIND11_MODULE(_C, m) {
       "forward() on checked, C-contiguous buffers given by address (0: absent).");
   m.def(
       "backward_ptr",
-      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, int K,
-         const std::vector<std::uintptr_t>& p, int kernel_size, int dilation, int iterations,
-         const std::string& center, const std::string& padding, const std::string& inject,
-         int num_threads) {
+      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, int K, const std::vector<std::uintptr_t>& p,
+         int kernel_size, int dilation, int iterations, const std::string& center, const std::string& padding,
+         const std::string& inject, int num_threads) {
         if (p.size() != 12) throw py::value_error("backward_ptr takes 12 addresses");
-        const auto cfg = raw_config(B, C, H, W, K, p[3] != 0, p[4] != 0, kernel_size, dilation,
-                                    iterations, center, padding, inject);
-        const char* names[] = {"grad_out", "x", "affinity", nullptr, nullptr, nullptr, "states",
-                               "grad_x", "grad_affinity"};
+        const auto cfg =
+            raw_config(B, C, H, W, K, p[3] != 0, p[4] != 0, kernel_size, dilation, iterations, center, padding, inject);
+        const char* names[] = {"grad_out", "x",      "affinity", nullptr,        nullptr,
+                               nullptr,    "states", "grad_x",   "grad_affinity"};
         for (int i = 0; i < 9; ++i)
           if (names[i] && (i != 6 || iterations > 0)) require(p[i], names[i]);
         if (cfg.has_confidence) require(p[9], "grad_confidence");
@@ -500,9 +467,8 @@ PYBIND11_MODULE(_C, m) {
       "grad_sparse_weight.");
   m.def(
       "deformable_forward_ptr",
-      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W,
-         const std::vector<std::uintptr_t>& p, int kernel_size, int dilation, int iterations,
-         const std::string& inject, int num_threads) {
+      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, const std::vector<std::uintptr_t>& p,
+         int kernel_size, int dilation, int iterations, const std::string& inject, int num_threads) {
         if (p.size() != 7) throw py::value_error("deformable_forward_ptr takes 7 addresses");
         if ((p[3] != 0) != (p[4] != 0)) throw py::value_error("sparse and sparse_weight must be given together");
         const auto cfg = raw_deformable_config(B, C, H, W, kernel_size, dilation, iterations, inject, p[3] != 0);
@@ -510,29 +476,26 @@ PYBIND11_MODULE(_C, m) {
         require(p[1], "affinity");
         require(p[2], "offset");
         require(p[5], "out");
-        with_precision(is_double,
-                       [&](auto zero) { deformable_forward_raw<decltype(zero)>(cfg, p, num_threads); });
+        with_precision(is_double, [&](auto zero) { deformable_forward_raw<decltype(zero)>(cfg, p, num_threads); });
       },
       "deformable_forward() on checked buffers given by address: x, affinity, offset, sparse, "
       "sparse_weight, out, states.");
   m.def(
       "deformable_backward_ptr",
-      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W,
-         const std::vector<std::uintptr_t>& p, int kernel_size, int dilation, int iterations,
-         const std::string& inject, int num_threads) {
+      [](bool is_double, int64_t B, int64_t C, int64_t H, int64_t W, const std::vector<std::uintptr_t>& p,
+         int kernel_size, int dilation, int iterations, const std::string& inject, int num_threads) {
         if (p.size() != 12) throw py::value_error("deformable_backward_ptr takes 12 addresses");
         if ((p[4] != 0) != (p[5] != 0)) throw py::value_error("sparse and sparse_weight must be given together");
         const auto cfg = raw_deformable_config(B, C, H, W, kernel_size, dilation, iterations, inject, p[4] != 0);
-        const char* names[] = {"grad_out", "x", "affinity", "offset", nullptr, nullptr, "states",
-                               "grad_x", "grad_affinity", "grad_offset"};
+        const char* names[] = {"grad_out", "x",      "affinity", "offset",        nullptr,
+                               nullptr,    "states", "grad_x",   "grad_affinity", "grad_offset"};
         for (int i = 0; i < 10; ++i)
           if (names[i] && (i != 6 || iterations > 0)) require(p[i], names[i]);
         if (cfg.has_sparse) {
           require(p[10], "grad_sparse");
           require(p[11], "grad_sparse_weight");
         }
-        with_precision(is_double,
-                       [&](auto zero) { deformable_backward_raw<decltype(zero)>(cfg, p, num_threads); });
+        with_precision(is_double, [&](auto zero) { deformable_backward_raw<decltype(zero)>(cfg, p, num_threads); });
       },
       "deformable_backward() on checked buffers given by address: grad_out, x, affinity, offset, "
       "sparse, sparse_weight, states, grad_x, grad_affinity, grad_offset, grad_sparse, "
@@ -559,8 +522,7 @@ PYBIND11_MODULE(_C, m) {
       py::arg("shape"), py::arg("dtype"), "Uninitialised array backed by the workspace cache.");
   m.def("workspace_cached_bytes", &sspn::Workspace::cached_bytes,
         "Bytes of scratch memory the kernels keep cached between calls.");
-  m.def("release_workspace", &sspn::Workspace::release_cached,
-        "Frees the scratch memory cached between calls.");
+  m.def("release_workspace", &sspn::Workspace::release_cached, "Frees the scratch memory cached between calls.");
   m.def(
       "hardware_threads", [] { return static_cast<int>(std::thread::hardware_concurrency()); },
       "std::thread::hardware_concurrency() as the library sees it.");

@@ -21,9 +21,8 @@ struct Dims {
   int k, kk, d;
   explicit Dims(const DeformableConfig& c)
       : B(c.batch), C(c.channels), H(c.height), W(c.width), P(c.height * c.width),
-        n(c.batch * c.channels * c.height * c.width), k(c.kernel_size),
-        kk(c.kernel_size * c.kernel_size), d(c.dilation) {}
-
+        n(c.batch * c.channels * c.height * c.width), k(c.kernel_size), kk(c.kernel_size * c.kernel_size),
+        d(c.dilation) {}
 };
 
 // The sample positions do not change from step to step (the offsets are fixed), so they are
@@ -85,8 +84,7 @@ inline T gather4(const T* plane, const int32_t* id, const T w[4]) {
 
 // y = step(S): rows [begin, end) of the flattened (B*H) row index.
 template <typename T>
-void step_rows(const Dims& D, const SampleTable<T>& tab, const T* aff, const T* S, T* y, int64_t begin,
-               int64_t end) {
+void step_rows(const Dims& D, const SampleTable<T>& tab, const T* aff, const T* S, T* y, int64_t begin, int64_t end) {
   for (int64_t row = begin; row < end; ++row) {
     const int64_t b = row / D.H, r = row % D.H;
     for (int64_t col = 0; col < D.W; ++col) {
@@ -153,8 +151,7 @@ void deformable_forward(const DeformableConfig& cfg, const DeformableForward<T>&
     T* y = buf.states ? buf.states + (T_ + t) * D.n : bufY;
     if (before) blend(D, prev, buf.sparse, buf.sparse_weight, S, num_threads);
     else std::memcpy(S, prev, sizeof(T) * D.n);
-    parallel_for(D.B * D.H, num_threads,
-                 [&](int64_t b, int64_t e) { step_rows(D, tab, buf.affinity, S, y, b, e); });
+    parallel_for(D.B * D.H, num_threads, [&](int64_t b, int64_t e) { step_rows(D, tab, buf.affinity, S, y, b, e); });
     if (after) {
       blend(D, y, buf.sparse, buf.sparse_weight, bufP, num_threads);
       prev = bufP;
@@ -228,10 +225,12 @@ void deformable_backward(const DeformableConfig& cfg, const DeformableBackward<T
             T w[4];
             tab.weights(e, w);
             // d(weight)/dy and d(weight)/dx of the corners (00, 01, 10, 11), zero outside.
+            // clang-format off: one row of corners (00, 01 / 10, 11) per line
             const T dwy[4] = {id[0] >= 0 ? lx - T(1) : T(0), id[1] >= 0 ? -lx : T(0),
                               id[2] >= 0 ? T(1) - lx : T(0), id[3] >= 0 ? lx : T(0)};
             const T dwx[4] = {id[0] >= 0 ? ly - T(1) : T(0), id[1] >= 0 ? T(1) - ly : T(0),
                               id[2] >= 0 ? -ly : T(0), id[3] >= 0 ? ly : T(0)};
+            // clang-format on
             const T a = buf.affinity[(b * D.kk + pos) * D.P + pix];
             T ga = 0, gy = 0, gx = 0;
             for (int64_t ch = 0; ch < D.C; ++ch) {

@@ -35,20 +35,17 @@ inline void sources_of(int64_t j, int off, int64_t N, bool zeros, int64_t& lo, i
 }
 
 // sum += sum_n a[n] * h[n] over columns [c0, c1): the backward's gather of dL/dS.
-#define SSPN_GATHER(T, NAME)                                                                   \
-  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* h, int64_t c0,       \
-                              int64_t c1, T* sum) {                                            \
-    interior_impl<T, true, true, false>(nb, a, h, nullptr, c0, c1, sum, nullptr);              \
+#define SSPN_GATHER(T, NAME)                                                                                  \
+  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* h, int64_t c0, int64_t c1, T* sum) { \
+    interior_impl<T, true, true, false>(nb, a, h, nullptr, c0, c1, sum, nullptr);                             \
   }
 SSPN_GATHER(float, gather_f32)
 SSPN_GATHER(double, gather_f64)
 #undef SSPN_GATHER
-inline void gather(int nb, const float* const* a, const float* const* h, int64_t c0, int64_t c1,
-                   float* sum) {
+inline void gather(int nb, const float* const* a, const float* const* h, int64_t c0, int64_t c1, float* sum) {
   gather_f32(nb, a, h, c0, c1, sum);
 }
-inline void gather(int nb, const double* const* a, const double* const* h, int64_t c0,
-                   int64_t c1, double* sum) {
+inline void gather(int nb, const double* const* a, const double* const* h, int64_t c0, int64_t c1, double* sum) {
   gather_f64(nb, a, h, c0, c1, sum);
 }
 
@@ -94,9 +91,10 @@ void weights_row(const Geometry& g, const T* aff, const T* conf, int64_t r, T* w
 // h = (1-sw) dL/dS_{t+1} when step t blends. Only this chain runs in the sweep; what the
 // gradients of the weights need is summed afterwards in one pass (accumulate_rows).
 template <typename T>
-inline __attribute__((always_inline)) void backward_gather_row(
-    const Geometry& g, const BackwardBuffers<T>& buf, const T* wc_plane, int64_t b, int64_t r,
-    const RowSource<T>& gin, T* gout, int64_t out_stride, bool blend) {
+inline __attribute__((always_inline)) void backward_gather_row(const Geometry& g, const BackwardBuffers<T>& buf,
+                                                               const T* wc_plane, int64_t b, int64_t r,
+                                                               const RowSource<T>& gin, T* gout, int64_t out_stride,
+                                                               bool blend) {
   const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
   const int NB = g.neighbours;
   std::vector<T>& tmp = scratch<T, kBackwardRow>(static_cast<size_t>(W * C));
@@ -124,7 +122,7 @@ inline __attribute__((always_inline)) void backward_gather_row(
         for (int64_t col = 0; col < W; ++col) dst[col] = (T(1) - w[col]) * gi[col];
       }
     }
-      const T* ap[kMaxNb];
+    const T* ap[kMaxNb];
     const T* hp[kMaxNb];
     int64_t ri_of[kMaxNb];
     int u_of[kMaxNb];
@@ -161,7 +159,7 @@ inline __attribute__((always_inline)) void backward_gather_row(
       for (int64_t col = c_hi; col < W; ++col) edge(col);
     }
   } else {
-  for (int n = 0; n < NB; ++n) {
+    for (int n = 0; n < NB; ++n) {
       int64_t r_lo, r_hi;
       sources_of(r, g.dy[n], H, g.zeros, r_lo, r_hi);
       const int dx = g.dx[n];
@@ -230,18 +228,17 @@ struct BlockArgs {
   const T* const* gS;
   int64_t b, r;
   int nb;
-  const int* act_n;      // neighbour index of each usable neighbour
-  const int64_t* soff;   // offset of its row (clamped) plus dx within a plane
-  const T* wn;           // NB rows of w_n
-  const T* wc;           // w_c row
-  T *G, *gsr, *gw, *gx0; // scratch rows the block results go to
+  const int* act_n;       // neighbour index of each usable neighbour
+  const int64_t* soff;    // offset of its row (clamped) plus dx within a plane
+  const T* wn;            // NB rows of w_n
+  const T* wc;            // w_c row
+  T *G, *gsr, *gw, *gx0;  // scratch rows the block results go to
 };
 
 // Sums over all steps for columns [c0, c1) in blocks of one vector; returns the first column
 // it did not do (the tail is left to the generic path).
 template <typename T>
-inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0,
-                                                               int64_t c1) {
+inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0, int64_t c1) {
   using V = typename Vec64<T>::type;
   constexpr int L = Vec64<T>::lanes;
   const Geometry& g = A.g;
@@ -295,22 +292,22 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
 }
 
 template <typename T>
-inline __attribute__((always_inline)) void accumulate_rows(
-    const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<T>& buf,
-    const T* const* gS, T* E, int64_t begin, int64_t end) {
+inline __attribute__((always_inline)) void accumulate_rows(const Geometry& g, const PropagateConfig& cfg,
+                                                           const BackwardBuffers<T>& buf, const T* const* gS, T* E,
+                                                           int64_t begin, int64_t end) {
   const int64_t W = g.W, C = g.C, P = g.P, H = g.H, n_all = g.B * C * P;
   const int NB = g.neighbours;
   const int T_ = g.iterations;
   std::vector<T>& tmp = scratch<T, kRow>(static_cast<size_t>(W * (2 * NB + 6 + 2 * C)));
-  T* wn = tmp.data();       // NB*W
-  T* G = wn + NB * W;       // (NB+1)*W, last row = centre
-  T* wc = G + (NB + 1) * W; // W
-  T* h = wc + W;            // W
-  T* xp = h + W;            // W
-  T* v = xp + W;            // W
-  T* gx0 = v + W;           // C*W
-  T* gw = gx0 + C * W;      // W  grad_sparse_weight row
-  T* gsr = gw + W;          // C*W grad_sparse row
+  T* wn = tmp.data();        // NB*W
+  T* G = wn + NB * W;        // (NB+1)*W, last row = centre
+  T* wc = G + (NB + 1) * W;  // W
+  T* h = wc + W;             // W
+  T* xp = h + W;             // W
+  T* v = xp + W;             // W
+  T* gx0 = v + W;            // C*W
+  T* gw = gx0 + C * W;       // W  grad_sparse_weight row
+  T* gsr = gw + W;           // C*W grad_sparse row
   for (int64_t row = begin; row < end; ++row) {
     const int64_t b = row / H, r = row % H;
     const T* aff = buf.affinity + b * g.K * P;
@@ -451,8 +448,7 @@ inline __attribute__((always_inline)) void accumulate_rows(
 
 // grad_confidence(j) = sum_n sum_{i: nb_n(i) = j} a_n(i) E_n(i), rows [begin, end).
 template <typename T>
-void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, const T* E,
-                          int64_t begin, int64_t end) {
+void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, const T* E, int64_t begin, int64_t end) {
   const int64_t W = g.W, P = g.P, H = g.H;
   const int NB = g.neighbours;
   for (int64_t row = begin; row < end; ++row) {
@@ -491,39 +487,34 @@ void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, cons
 
 // The two heavy backward loops, compiled per instruction set like `gather` (and `interior` in
 // forward.cpp).
-#define SSPN_BACKWARD_CLONES(T, SUFFIX)                                                         \
-  SSPN_MULTIVERSION void gather_row_##SUFFIX(const Geometry& g, const BackwardBuffers<T>& buf,  \
-                                             const T* wc, int64_t b, int64_t r,                 \
-                                             const RowSource<T>& gin, T* gout, int64_t stride,  \
-                                             bool blend) {                                      \
-    backward_gather_row<T>(g, buf, wc, b, r, gin, gout, stride, blend);                         \
-  }                                                                                             \
-  SSPN_MULTIVERSION void accumulate_##SUFFIX(const Geometry& g, const PropagateConfig& cfg,     \
-                                             const BackwardBuffers<T>& buf, const T* const* gS, \
-                                             T* E, int64_t begin, int64_t end) {                \
-    accumulate_rows<T>(g, cfg, buf, gS, E, begin, end);                                         \
+#define SSPN_BACKWARD_CLONES(T, SUFFIX)                                                                                \
+  SSPN_MULTIVERSION void gather_row_##SUFFIX(const Geometry& g, const BackwardBuffers<T>& buf, const T* wc, int64_t b, \
+                                             int64_t r, const RowSource<T>& gin, T* gout, int64_t stride,              \
+                                             bool blend) {                                                             \
+    backward_gather_row<T>(g, buf, wc, b, r, gin, gout, stride, blend);                                                \
+  }                                                                                                                    \
+  SSPN_MULTIVERSION void accumulate_##SUFFIX(const Geometry& g, const PropagateConfig& cfg,                            \
+                                             const BackwardBuffers<T>& buf, const T* const* gS, T* E, int64_t begin,   \
+                                             int64_t end) {                                                            \
+    accumulate_rows<T>(g, cfg, buf, gS, E, begin, end);                                                                \
   }
 SSPN_BACKWARD_CLONES(float, f32)
 SSPN_BACKWARD_CLONES(double, f64)
 #undef SSPN_BACKWARD_CLONES
-inline void gather_row(const Geometry& g, const BackwardBuffers<float>& buf, const float* wc,
-                       int64_t b, int64_t r, const RowSource<float>& gin, float* gout,
-                       int64_t stride, bool blend) {
+inline void gather_row(const Geometry& g, const BackwardBuffers<float>& buf, const float* wc, int64_t b, int64_t r,
+                       const RowSource<float>& gin, float* gout, int64_t stride, bool blend) {
   gather_row_f32(g, buf, wc, b, r, gin, gout, stride, blend);
 }
-inline void gather_row(const Geometry& g, const BackwardBuffers<double>& buf, const double* wc,
-                       int64_t b, int64_t r, const RowSource<double>& gin, double* gout,
-                       int64_t stride, bool blend) {
+inline void gather_row(const Geometry& g, const BackwardBuffers<double>& buf, const double* wc, int64_t b, int64_t r,
+                       const RowSource<double>& gin, double* gout, int64_t stride, bool blend) {
   gather_row_f64(g, buf, wc, b, r, gin, gout, stride, blend);
 }
-inline void accumulate(const Geometry& g, const PropagateConfig& cfg,
-                       const BackwardBuffers<float>& buf, const float* const* gS, float* E,
-                       int64_t begin, int64_t end) {
+inline void accumulate(const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<float>& buf,
+                       const float* const* gS, float* E, int64_t begin, int64_t end) {
   accumulate_f32(g, cfg, buf, gS, E, begin, end);
 }
-inline void accumulate(const Geometry& g, const PropagateConfig& cfg,
-                       const BackwardBuffers<double>& buf, const double* const* gS, double* E,
-                       int64_t begin, int64_t end) {
+inline void accumulate(const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<double>& buf,
+                       const double* const* gS, double* E, int64_t begin, int64_t end) {
   accumulate_f64(g, cfg, buf, gS, E, begin, end);
 }
 
@@ -536,8 +527,7 @@ std::unique_ptr<Workspace> uninitialized(int64_t n) {
 }  // namespace
 
 template <typename T>
-void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& buf,
-                        int num_threads) {
+void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& buf, int num_threads) {
   const Geometry g(cfg);
   const int64_t n = g.B * g.C * g.P, rows = g.B * g.H;
   if (g.B * g.P == 0) return;
@@ -557,8 +547,8 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   const auto hist = uninitialized<T>((T_ - 1) * n);
   std::vector<T*> gS_table(T_ + 1);
   for (int t = 0; t <= T_; ++t)
-    gS_table[t] = t == T_ ? const_cast<T*>(buf.grad_out)
-                          : (t == 0 ? buf.grad_x : static_cast<T*>(hist->data()) + (t - 1) * n);
+    gS_table[t] =
+        t == T_ ? const_cast<T*>(buf.grad_out) : (t == 0 ? buf.grad_x : static_cast<T*>(hist->data()) + (t - 1) * n);
   auto gS = [&](int t) -> T* { return gS_table[t]; };
   // w_c per pixel, for the current-centre term of the sweep (iteration-independent).
   const auto wc_plane = uninitialized<T>(g.current ? g.B * g.P : 0);
@@ -567,8 +557,7 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
       std::vector<T>& wn = scratch<T, kRow>(static_cast<size_t>(g.W * g.neighbours));
       for (int64_t row = begin; row < end; ++row) {
         const int64_t b = row / g.H, r = row % g.H;
-        weights_row(g, buf.affinity + b * g.K * g.P,
-                    buf.confidence ? buf.confidence + b * g.P : nullptr, r, wn.data(),
+        weights_row(g, buf.affinity + b * g.K * g.P, buf.confidence ? buf.confidence + b * g.P : nullptr, r, wn.data(),
                     static_cast<T*>(wc_plane->data()) + b * g.P + r * g.W);
       }
     });
@@ -578,8 +567,7 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
   const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
   const int64_t band_rows = (g.H + bpi - 1) / bpi;
-  const std::vector<int> groups =
-      plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
+  const std::vector<int> groups = plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
   int done = 0;
   for (const int m : groups) {
     const int t_hi = T_ - 1 - done;
@@ -604,15 +592,11 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   const auto E = uninitialized<T>(buf.grad_confidence ? g.B * g.neighbours * g.P : 0);
   T* Ep = buf.grad_confidence ? static_cast<T*>(E->data()) : nullptr;
   const T* const* table = gS_table.data();
-  parallel_for(rows, num_threads,
-               [&](int64_t b, int64_t e) { accumulate(g, cfg, buf, table, Ep, b, e); });
-  if (Ep)
-    parallel_for(rows, num_threads,
-                 [&](int64_t b, int64_t e) { confidence_grad_rows(g, buf, Ep, b, e); });
+  parallel_for(rows, num_threads, [&](int64_t b, int64_t e) { accumulate(g, cfg, buf, table, Ep, b, e); });
+  if (Ep) parallel_for(rows, num_threads, [&](int64_t b, int64_t e) { confidence_grad_rows(g, buf, Ep, b, e); });
 }
 
 template void propagate_backward<float>(const PropagateConfig&, const BackwardBuffers<float>&, int);
-template void propagate_backward<double>(const PropagateConfig&, const BackwardBuffers<double>&,
-                                         int);
+template void propagate_backward<double>(const PropagateConfig&, const BackwardBuffers<double>&, int);
 
 }  // namespace sspn

@@ -8,8 +8,7 @@
 namespace sspn {
 
 std::string validate(const PropagateConfig& cfg) {
-  if (cfg.batch < 0 || cfg.channels < 0 || cfg.height < 0 || cfg.width < 0)
-    return "shape must be non-negative";
+  if (cfg.batch < 0 || cfg.channels < 0 || cfg.height < 0 || cfg.width < 0) return "shape must be non-negative";
   if (cfg.kernel_size < 1 || cfg.kernel_size % 2 == 0 || cfg.kernel_size > kMaxKernel)
     return "kernel_size must be odd and in [1, " + std::to_string(kMaxKernel) + "], got " +
            std::to_string(cfg.kernel_size);
@@ -17,8 +16,8 @@ std::string validate(const PropagateConfig& cfg) {
   if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
   const int kk = cfg.kernel_size * cfg.kernel_size;
   if (cfg.affinity_channels != kk - 1 && cfg.affinity_channels != kk)
-    return "affinity has " + std::to_string(cfg.affinity_channels) + " channels, expected " +
-           std::to_string(kk - 1) + " or " + std::to_string(kk);
+    return "affinity has " + std::to_string(cfg.affinity_channels) + " channels, expected " + std::to_string(kk - 1) +
+           " or " + std::to_string(kk);
   return "";
 }
 

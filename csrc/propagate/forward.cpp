@@ -29,35 +29,34 @@ namespace {
 
 // The forward's weighted sums over the neighbours: interior_impl (interior.h) compiled per
 // instruction set.
-#define SSPN_INTERIOR(T, NAME)                                                                 \
-  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* q, const T* const* s, \
-                              int64_t c0, int64_t c1, T* wsum, T* acc, bool sum) {            \
-    if (q) {                                                                                   \
-      if (sum) interior_impl<T, true, true>(nb, a, q, s, c0, c1, wsum, acc);                   \
-      else interior_impl<T, true, false>(nb, a, q, s, c0, c1, wsum, acc);                      \
-    } else {                                                                                   \
-      if (sum) interior_impl<T, false, true>(nb, a, q, s, c0, c1, wsum, acc);                  \
-      else interior_impl<T, false, false>(nb, a, q, s, c0, c1, wsum, acc);                     \
-    }                                                                                          \
+#define SSPN_INTERIOR(T, NAME)                                                                                         \
+  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* q, const T* const* s, int64_t c0, int64_t c1, \
+                              T* wsum, T* acc, bool sum) {                                                             \
+    if (q) {                                                                                                           \
+      if (sum) interior_impl<T, true, true>(nb, a, q, s, c0, c1, wsum, acc);                                           \
+      else interior_impl<T, true, false>(nb, a, q, s, c0, c1, wsum, acc);                                              \
+    } else {                                                                                                           \
+      if (sum) interior_impl<T, false, true>(nb, a, q, s, c0, c1, wsum, acc);                                          \
+      else interior_impl<T, false, false>(nb, a, q, s, c0, c1, wsum, acc);                                             \
+    }                                                                                                                  \
   }
 SSPN_INTERIOR(float, interior_f32)
 SSPN_INTERIOR(double, interior_f64)
 #undef SSPN_INTERIOR
 
-inline void interior(int nb, const float* const* a, const float* const* q, const float* const* s,
-                     int64_t c0, int64_t c1, float* wsum, float* acc, bool sum) {
+inline void interior(int nb, const float* const* a, const float* const* q, const float* const* s, int64_t c0,
+                     int64_t c1, float* wsum, float* acc, bool sum) {
   interior_f32(nb, a, q, s, c0, c1, wsum, acc, sum);
 }
-inline void interior(int nb, const double* const* a, const double* const* q,
-                     const double* const* s, int64_t c0, int64_t c1, double* wsum, double* acc,
-                     bool sum) {
+inline void interior(int nb, const double* const* a, const double* const* q, const double* const* s, int64_t c0,
+                     int64_t c1, double* wsum, double* acc, bool sum) {
   interior_f64(nb, a, q, s, c0, c1, wsum, acc, sum);
 }
 
 // Forward row: out row r of x'_t (blended if `blend`) from the rows of S_t in `S`.
 template <typename T>
-void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int64_t r,
-                 const RowSource<T>& S, T* out, int64_t out_stride, bool blend) {
+void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int64_t r, const RowSource<T>& S, T* out,
+                 int64_t out_stride, bool blend) {
   const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
   std::vector<T>& tmp = scratch<T, kRow>(static_cast<size_t>(W * (C + 1)));
   T* wsum = tmp.data();
@@ -138,15 +137,13 @@ void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int
 }
 
 template <typename T>
-void blend_rows(const Geometry& g, const T* x, const T* sparse, const T* sw, T* out, int64_t begin,
-                int64_t end) {
+void blend_rows(const Geometry& g, const T* x, const T* sparse, const T* sw, T* out, int64_t begin, int64_t end) {
   for (int64_t row = begin; row < end; ++row) {
     const int64_t b = row / g.H, r = row % g.H;
     const T* w = sw + b * g.P + r * g.W;
     for (int64_t ch = 0; ch < g.C; ++ch) {
       const int64_t o = (b * g.C + ch) * g.P + r * g.W;
-      for (int64_t col = 0; col < g.W; ++col)
-        out[o + col] = w[col] * sparse[o + col] + (T(1) - w[col]) * x[o + col];
+      for (int64_t col = 0; col < g.W; ++col) out[o + col] = w[col] * sparse[o + col] + (T(1) - w[col]) * x[o + col];
     }
   }
 }
@@ -173,9 +170,8 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
       s0 = std::make_unique<Workspace>(sizeof(T) * n);
       dst = static_cast<T*>(s0->data());
     }
-    parallel_for(rows, num_threads, [&](int64_t b, int64_t e) {
-      blend_rows(g, buf.x, buf.sparse, buf.sparse_weight, dst, b, e);
-    });
+    parallel_for(rows, num_threads,
+                 [&](int64_t b, int64_t e) { blend_rows(g, buf.x, buf.sparse, buf.sparse_weight, dst, b, e); });
     S0 = dst;
   } else if (buf.states) {
     std::memcpy(buf.states, buf.x, sizeof(T) * n);
@@ -186,8 +182,7 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
   // that the last group writes `out` and no group writes the buffer it reads.
   const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
   const int64_t band_rows = (g.H + bpi - 1) / bpi;
-  const std::vector<int> groups =
-      plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
+  const std::vector<int> groups = plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));
   std::unique_ptr<Workspace> spare;
   if (!buf.states && groups.size() > 1) spare = std::make_unique<Workspace>(sizeof(T) * n);
   const T* S = S0;

@@ -16,16 +16,15 @@ struct Geometry {
   int K;                  // affinity channels
   int neighbours;         // k*k-1
   bool derived_centre;
-  int centre_channel;     // valid when !derived_centre
+  int centre_channel;                // valid when !derived_centre
   std::vector<int> dy, dx, channel;  // per neighbour
   bool zeros, current, confidence, sparse;
   int iterations;
   int kernel_size, dilation;
 
   explicit Geometry(const PropagateConfig& cfg)
-      : B(cfg.batch), C(cfg.channels), H(cfg.height), W(cfg.width), P(cfg.height * cfg.width),
-        K(cfg.affinity_channels), iterations(cfg.iterations), kernel_size(cfg.kernel_size),
-        dilation(cfg.dilation) {
+      : B(cfg.batch), C(cfg.channels), H(cfg.height), W(cfg.width), P(cfg.height * cfg.width), K(cfg.affinity_channels),
+        iterations(cfg.iterations), kernel_size(cfg.kernel_size), dilation(cfg.dilation) {
     const int k = cfg.kernel_size, d = cfg.dilation, kk = k * k, c = kk / 2;
     neighbours = kk - 1;
     derived_centre = (K == kk - 1);
@@ -43,9 +42,7 @@ struct Geometry {
   }
 
   // Does step t blend its output with the sparse input?
-  bool blends(int t, Inject inject) const {
-    return sparse && (inject == Inject::After || t + 1 < iterations);
-  }
+  bool blends(int t, Inject inject) const { return sparse && (inject == Inject::After || t + 1 < iterations); }
 };
 
 constexpr int kMaxNb = kMaxKernel * kMaxKernel - 1;

@@ -16,9 +16,8 @@
 namespace sspn {
 
 template <typename T, bool kConf, bool kSum, bool kAcc = true>
-inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a,
-                                                        const T* const* q, const T* const* s,
-                                                        int64_t c0, int64_t c1, T* wsum, T* acc) {
+inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a, const T* const* q,
+                                                         const T* const* s, int64_t c0, int64_t c1, T* wsum, T* acc) {
   using V = typename Vec64<T>::type;
   constexpr int L = Vec64<T>::lanes;
   int64_t col = c0;

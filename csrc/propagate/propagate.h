@@ -55,12 +55,12 @@ struct BackwardBuffers {
   const T* confidence = nullptr;
   const T* sparse = nullptr;
   const T* sparse_weight = nullptr;
-  const T* states = nullptr;  // as written by the forward; required when iterations > 0
-  T* grad_x = nullptr;                  // (B,C,H,W)
-  T* grad_affinity = nullptr;           // (B,K,H,W)
-  T* grad_confidence = nullptr;         // (B,1,H,W), required iff has_confidence
-  T* grad_sparse = nullptr;             // (B,C,H,W), required iff has_sparse
-  T* grad_sparse_weight = nullptr;      // (B,1,H,W), required iff has_sparse
+  const T* states = nullptr;        // as written by the forward; required when iterations > 0
+  T* grad_x = nullptr;              // (B,C,H,W)
+  T* grad_affinity = nullptr;       // (B,K,H,W)
+  T* grad_confidence = nullptr;     // (B,1,H,W), required iff has_confidence
+  T* grad_sparse = nullptr;         // (B,C,H,W), required iff has_sparse
+  T* grad_sparse_weight = nullptr;  // (B,1,H,W), required iff has_sparse
 };
 
 // Both run on `num_threads` threads (<= 1: the calling thread only). Results do not depend on
@@ -69,7 +69,6 @@ template <typename T>
 void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf, int num_threads);
 
 template <typename T>
-void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& buf,
-                        int num_threads);
+void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& buf, int num_threads);
 
 }  // namespace sspn

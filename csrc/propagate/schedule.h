@@ -42,8 +42,8 @@ inline int64_t bands_per_image(int64_t B, int64_t H, int num_threads) {
 
 // How many steps one sweep fuses: as many as keep the rows between the leading and trailing
 // step within ~1 MiB (a share of L2), and the halo under half a band.
-inline int group_steps(const Geometry& g, int64_t dd, int64_t band_rows, int remaining,
-                       size_t elem, int planes_per_row) {
+inline int group_steps(const Geometry& g, int64_t dd, int64_t band_rows, int remaining, size_t elem,
+                       int planes_per_row) {
   if (dd == 0) return remaining;
   const double row_bytes = static_cast<double>(g.W) * elem * planes_per_row;
   const int64_t window = std::max<int64_t>(1, static_cast<int64_t>((1 << 20) / row_bytes));
@@ -56,8 +56,7 @@ inline int group_steps(const Geometry& g, int64_t dd, int64_t band_rows, int rem
 // of level j (0-based) from level j-1 (`in`; level 0 reads `first`) into out[ch*out_stride+col].
 // Level m-1 writes own rows into `last` (batch slice, (C,H,W)); others into rings.
 template <typename T, typename LevelRow>
-void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T* first, T* last,
-                LevelRow&& level_row) {
+void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T* first, T* last, LevelRow&& level_row) {
   const int64_t W = g.W, C = g.C, P = g.P, H = g.H;
   const int64_t ring_rows = 2 * dd + 1;
   std::vector<T>& rings = scratch<T, kRings>(static_cast<size_t>(std::max(m - 1, 0) * ring_rows * C * W));
@@ -93,8 +92,8 @@ void for_each_band(const Geometry& g, int64_t bpi, int64_t band_rows, int num_th
 }
 
 // The sizes of the fused groups that cover `steps` steps, in order.
-inline std::vector<int> plan_groups(const Geometry& g, int64_t dd, int64_t band_rows, int steps,
-                                    size_t elem, int planes) {
+inline std::vector<int> plan_groups(const Geometry& g, int64_t dd, int64_t band_rows, int steps, size_t elem,
+                                    int planes) {
   std::vector<int> out;
   for (int done = 0; done < steps;) {
     out.push_back(group_steps(g, dd, band_rows, steps - done, elem, planes));

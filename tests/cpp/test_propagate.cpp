@@ -147,7 +147,7 @@ void check_case(const PropagateConfig& c, int id) {
     for (size_t i = 0; i < o.size(); ++i) l += g[i] * o[i];
     return l;
   };
-  auto fd = [&](std::vector<double> Inputs::*field, size_t i) {
+  auto fd = [&](std::vector<double> Inputs::* field, size_t i) {
     Inputs p = in, m = in;
     const double h = 1e-6;
     (p.*field)[i] += h;
@@ -160,7 +160,8 @@ void check_case(const PropagateConfig& c, int id) {
     for (size_t i = 0; i < in.q.size(); i += 5) expect_close(gq[i], fd(&Inputs::q, i), 1e-6, "grad_confidence", id);
   if (c.has_sparse) {
     for (size_t i = 0; i < in.s.size(); i += 5) expect_close(gs[i], fd(&Inputs::s, i), 1e-6, "grad_sparse", id);
-    for (size_t i = 0; i < in.sw.size(); i += 5) expect_close(gsw[i], fd(&Inputs::sw, i), 1e-6, "grad_sparse_weight", id);
+    for (size_t i = 0; i < in.sw.size(); i += 5)
+      expect_close(gsw[i], fd(&Inputs::sw, i), 1e-6, "grad_sparse_weight", id);
   }
 }
 
