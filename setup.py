@@ -1,4 +1,4 @@
-"""Builds sspn_ops._C from csrc/ (the kernels) and python/ (the pybind11 bindings).
+"""Builds sspn_ops.backends.cpu._C from csrc/ (the kernels) and python/ (the pybind11 bindings).
 
 The flags: -O3 for auto-vectorised row loops; -fno-math-errno lets the compiler vectorise
 without errno bookkeeping. No -ffast-math: it would reorder sums and break exactness against
@@ -13,14 +13,22 @@ from setuptools import setup
 compile_args = [] if sys.platform == "win32" else ["-O3", "-fno-math-errno", "-Wno-psabi"]
 link_args = []
 # OpenMP on Linux, where torch's own libgomp.so.1 is what the loader binds us to (README,
-# "Threads"); elsewhere the std::thread pool in csrc/parallel_for.cpp.
+# "Threads"); elsewhere the std::thread pool in csrc/common/parallel_for.cpp.
 if sys.platform.startswith("linux"):
     compile_args.append("-fopenmp")
     link_args.append("-fopenmp")
 
 ext = Pybind11Extension(
     "sspn_ops.backends.cpu._C",
-    sources=["python/bindings.cpp", "csrc/propagate.cpp", "csrc/parallel_for.cpp", "csrc/workspace.cpp", "csrc/deformable.cpp"],
+    sources=[
+        "python/bindings.cpp",
+        "csrc/common/parallel_for.cpp",
+        "csrc/common/workspace.cpp",
+        "csrc/propagate/config.cpp",
+        "csrc/propagate/forward.cpp",
+        "csrc/propagate/backward.cpp",
+        "csrc/deformable/deformable.cpp",
+    ],
     include_dirs=["csrc"],
     cxx_std=17,
     extra_compile_args=compile_args,
