@@ -1,14 +1,14 @@
-#include "parallel_for.h"
+#include "common/parallel_for.h"
 
 #include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
 #include <condition_variable>
-#include <mutex>
-#include <thread>
 #include <cstdlib>
 #include <cstring>
+#include <mutex>
+#include <thread>
 #include <vector>
 
 #ifdef _OPENMP
