@@ -5,6 +5,7 @@ without errno bookkeeping. No -ffast-math: it would reorder sums and break exact
 the reference and bit-identical results across machines. No -march=native: a built wheel
 must run on any x86-64 (or Arm) machine.
 """
+
 import sys
 
 from pybind11.setup_helpers import Pybind11Extension, build_ext
@@ -12,8 +13,8 @@ from setuptools import setup
 
 compile_args = [] if sys.platform == "win32" else ["-O3", "-fno-math-errno", "-Wno-psabi"]
 link_args = []
-# OpenMP on Linux, where torch's own libgomp.so.1 is what the loader binds us to (README,
-# "Threads"); elsewhere the std::thread pool in csrc/common/parallel_for.cpp.
+# OpenMP on Linux, where torch's own libgomp.so.1 is what the loader binds us to (docs/design.md,
+# "CPU kernels"); elsewhere the std::thread pool in csrc/common/parallel_for.cpp.
 if sys.platform.startswith("linux"):
     compile_args.append("-fopenmp")
     link_args.append("-fopenmp")

@@ -7,6 +7,7 @@ The frame is the built-in demo room at 640x480 (no data needed). Stages: SIFT ke
 the whole (SIFT + sampling + completion). On CUDA, GPU time is also measured with CUDA events
 around the completion (colour conversion on the CPU excluded), after synchronising.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,12 +60,20 @@ def main() -> int:
     except (OSError, StopIteration):
         pass
     where = torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu
-    print(f"640x480, {int(mask.sum())} SIFT keypoints, device {dev} ({where}), {torch.get_num_threads()} torch threads, "
-          f"torch {torch.__version__}, median of {args.repeat}")
+    print(
+        f"640x480, {int(mask.sum())} SIFT keypoints, device {dev} ({where}), {torch.get_num_threads()} torch threads, "
+        f"torch {torch.__version__}, median of {args.repeat}"
+    )
     rows = [
         ("SIFT keypoints (CPU)", _median_ms(lambda: sift_keypoints(rgb, 800), args.repeat, sync)),
-        ("complete_depth, multigrid default", _median_ms(lambda: complete_depth(rgb, sparse_t, mask_t, device=dev), args.repeat, sync)),
-        ("complete_depth, CSPN schedule", _median_ms(lambda: complete_depth(rgb, sparse_t, mask_t, device=dev, **CSPN_SCHEDULE), args.repeat, sync)),
+        (
+            "complete_depth, multigrid default",
+            _median_ms(lambda: complete_depth(rgb, sparse_t, mask_t, device=dev), args.repeat, sync),
+        ),
+        (
+            "complete_depth, CSPN schedule",
+            _median_ms(lambda: complete_depth(rgb, sparse_t, mask_t, device=dev, **CSPN_SCHEDULE), args.repeat, sync),
+        ),
         ("whole: SIFT + sampling + multigrid", _median_ms(whole, args.repeat, sync)),
     ]
     for label, ms in rows:

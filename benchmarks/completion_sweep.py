@@ -9,6 +9,7 @@ over the frames. The choice: among the schedules whose coarsest level lets one s
 these frames while leaving larger empty regions unreached), the fastest whose mean REL is
 within 1% of the best. docs/completion.md records the result.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,8 +24,8 @@ import torch
 
 from sspn_ops.completion.core import CSPN_SCHEDULE, SSPN_SCHEDULE, complete_depth
 from sspn_ops.completion.depth_io import read_depth, read_rgb
-from sspn_ops.metrics import depth_metrics
 from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
+from sspn_ops.metrics import depth_metrics
 
 
 def open3d_nyu_depth(path: Path) -> np.ndarray:
@@ -43,7 +44,10 @@ def nyu_frames(real: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         frames["nyu_rcnn_depth_demo"] = (read_rgb(rcnn / "images.png"), read_depth(rcnn / "depth.png", 1000))
     for rgb in sorted((real / "metric3d_demo" / "nyu_demo" / "rgb").glob("rgb_*.jpg")):
         i = rgb.stem.split("_")[1]
-        frames[f"metric3d nyu_{i}"] = (read_rgb(rgb), read_depth(rgb.parents[1] / "depth" / f"sync_depth_{i}.png", 1000))
+        frames[f"metric3d nyu_{i}"] = (
+            read_rgb(rgb),
+            read_depth(rgb.parents[1] / "depth" / f"sync_depth_{i}.png", 1000),
+        )
     o3d = real / "open3d_testdata_rgbd"
     if (o3d / "NYU_depth.pgm").exists():
         frames["open3d NYU"] = (read_rgb(o3d / "NYU_color.ppm"), open3d_nyu_depth(o3d / "NYU_depth.pgm"))
@@ -52,7 +56,9 @@ def nyu_frames(real: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--shared", default=os.environ.get("SSPN_SHARED", str(Path(__file__).resolve().parents[2] / "shared")))
+    ap.add_argument(
+        "--shared", default=os.environ.get("SSPN_SHARED", str(Path(__file__).resolve().parents[2] / "shared"))
+    )
     ap.add_argument("--quick", action="store_true", help="a smaller grid")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -65,7 +71,10 @@ def main() -> int:
     for name, (rgb, gt) in frames.items():
         sparse, mask = sparse_from_depth(gt, sift_keypoints(rgb, 800))
         data[name] = (rgb, gt, sparse, mask)
-        print(f"{name}: {rgb.shape[1]}x{rgb.shape[0]}, {int(mask.sum())} keypoints with depth, {100 * (gt > 0).mean():.0f}% valid ground truth")
+        print(
+            f"{name}: {rgb.shape[1]}x{rgb.shape[0]}, {int(mask.sum())} keypoints with depth, "
+            f"{100 * (gt > 0).mean():.0f}% valid ground truth"
+        )
     grid = dict(levels=(4, 5, 6, 7), iterations=(10, 20, 30), dilations=(1, 2), sigma=(3.0, 4.0, 6.0, 10.0, 20.0))
     if args.quick:
         grid = dict(levels=(4, 5, 6), iterations=(20, 30), dilations=(1,), sigma=(6.0,))
@@ -98,8 +107,10 @@ def main() -> int:
         return 0
     best = np.mean([m["rel"] for m in eligible[0][1]])
     close = [r for r in eligible if np.mean([m["rel"] for m in r[1]]) <= 1.01 * best]
-    print(f"\nbest mean REL with reach >= 320 px: {eligible[0][0]} ({best:.4f}); "
-          f"fastest within 1% of it: {min(close, key=lambda r: r[2])[0]}")
+    print(
+        f"\nbest mean REL with reach >= 320 px: {eligible[0][0]} ({best:.4f}); "
+        f"fastest within 1% of it: {min(close, key=lambda r: r[2])[0]}"
+    )
     return 0
 
 

@@ -1,7 +1,8 @@
 """Options of the benchmark suites (not part of the test command):
 
-    pytest benchmarks/ --benchmark-only [--bench-device cuda] [--bench-size 640x960] [--bench-batch 1]
+pytest benchmarks/ --benchmark-only [--bench-device cuda] [--bench-size 640x960] [--bench-batch 1]
 """
+
 import pytest
 import torch
 

@@ -25,6 +25,7 @@ the forward step spills 120 bytes), in a Warp kernel cache of its own: run once 
 Run on the GPU machine:
     python3 benchmarks/deformable_gpu.py [--repeat 30] [--impls torchvision,warp,warp+graph] [--launch 256x4]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,12 +39,21 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sspn_ops import deformable_propagate, reference  # noqa: E402
-from sspn_ops.bench.harness import captured, cuda_event_times, one_line  # noqa: E402
 from sspn_ops.bench.arguments import csv_choices  # noqa: E402
+from sspn_ops.bench.harness import captured, cuda_event_times, one_line  # noqa: E402
 
 MODES = ("forward", "forward+backward")
 # The baselines come first so that every later row of a mode can show its ratios.
-IMPLS = ("torchvision", "torchvision+graph", "reference", "compiled", "warp", "warp+graph", "warp-det", "warp-det+graph")
+IMPLS = (
+    "torchvision",
+    "torchvision+graph",
+    "reference",
+    "compiled",
+    "warp",
+    "warp+graph",
+    "warp-det",
+    "warp-det+graph",
+)
 BASELINES = ("torchvision", "reference", "compiled")
 
 
@@ -89,6 +99,7 @@ def implementation(name):
 
 def deterministic(fn):
     """`fn` run under torch.use_deterministic_algorithms(True), the setting restored after."""
+
     def run(*args, **kwargs):
         before = torch.are_deterministic_algorithms_enabled()
         torch.use_deterministic_algorithms(True)
@@ -96,6 +107,7 @@ def deterministic(fn):
             return fn(*args, **kwargs)
         finally:
             torch.use_deterministic_algorithms(before)
+
     return run
 
 
@@ -158,20 +170,29 @@ def set_launch_shape(ap, text):
 
 
 def main():
-    ap = argparse.ArgumentParser(description="NLSPN-style deformable propagation (18 steps, 960x640) on the GPU: "
-                                             "torchvision vs our reference, compiled and warp backend")
+    ap = argparse.ArgumentParser(
+        description="NLSPN-style deformable propagation (18 steps, 960x640) on the GPU: "
+        "torchvision vs our reference, compiled and warp backend"
+    )
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--steps", type=int, default=18)
-    ap.add_argument("--impls", type=parse_impls, default=list(IMPLS),
-                    help=f"comma list of implementations to time (default all: {','.join(IMPLS)})")
+    ap.add_argument(
+        "--impls",
+        type=parse_impls,
+        default=list(IMPLS),
+        help=f"comma list of implementations to time (default all: {','.join(IMPLS)})",
+    )
     ap.add_argument("--launch", help="THREADSxBLOCKS launch shape of the warp kernels (default: the shipped one)")
     args = ap.parse_args()
     if not torch.cuda.is_available():
         ap.error("needs a CUDA device (torch.cuda.is_available() is False)")
     if args.launch:
         set_launch_shape(ap, args.launch)
-    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; NLSPN-style {args.steps} steps, k=3, "
-          f"B=1 960x640 fp32, median of {args.repeat}", flush=True)
+    print(
+        f"{torch.cuda.get_device_name()}, torch {torch.__version__}; NLSPN-style {args.steps} steps, k=3, "
+        f"B=1 960x640 fp32, median of {args.repeat}",
+        flush=True,
+    )
     # Exactness: our step against torchvision's, one step at a time, so that drift over the 18
     # steps does not hide (or pass for) a wrong step.
     x, aff, off, sparse, mask = inputs()
@@ -185,8 +206,11 @@ def main():
             s = want
     print(f"largest per-step difference from torchvision: {worst:.2e}", flush=True)
     del x, aff, off, sparse, mask, s, want, got
-    print(f"{'mode':17s} {'impl':14s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} "
-          f"{'peak MiB':>8s} {'1st call s':>10s}", flush=True)
+    print(
+        f"{'mode':17s} {'impl':14s} {'median ms':>9s} {'vs tv':>6s} {'vs eager':>8s} {'vs compiled':>11s} "
+        f"{'peak MiB':>8s} {'1st call s':>10s}",
+        flush=True,
+    )
     for mode in MODES:
         base = {}
         for name in args.impls:
@@ -198,8 +222,10 @@ def main():
             if name in BASELINES:
                 base[name] = ms
             r = [f"{base[b] / ms:.1f}x" if b in base else "-" for b in BASELINES]
-            print(f"{mode:17s} {name:14s} {ms:9.3f} {r[0]:>6s} {r[1]:>8s} {r[2]:>11s} {mib:8.0f} {first:10.2f}",
-                  flush=True)
+            print(
+                f"{mode:17s} {name:14s} {ms:9.3f} {r[0]:>6s} {r[1]:>8s} {r[2]:>11s} {mib:8.0f} {first:10.2f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

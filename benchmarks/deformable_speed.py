@@ -1,6 +1,7 @@
 """NLSPN-style propagation (18 steps, k=3, B=1 960x640, sparse blended before each step): the
 fused CPU backend against the reference, forward and forward+backward, medians, one run.
 Run: python benchmarks/deformable_speed.py"""
+
 import statistics
 import time
 

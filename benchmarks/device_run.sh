@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One call on the GPU machine (see README, "Tests"): builds the extension in place, then runs the
+# One call on the GPU machine (see docs/gpu.md, "Tests and benchmarks"): builds the extension in place, then runs the
 # stages named as arguments, logs under $OUT. Stages: tests, profile, levels, bench-sspn,
 # bench-train, bench-cspn, deformable, deformable-compiled, completion, models, models-configs, models-profile, model-parts, pytest-bench. The GPU machine has torch, torchvision and Triton
 # but not OpenCV or h5py: the completion stage needs an opencv-python-headless wheel
-# carried over and installed into the same --target as Warp (README, "Tests").
+# carried over and installed into the same --target as Warp (docs/gpu.md, "Tests and benchmarks").
 set -uo pipefail
 OUT="${OUT:-/tmp/out}"
 mkdir -p "$OUT"

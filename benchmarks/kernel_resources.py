@@ -6,6 +6,7 @@ occupancy, read at no device time.
 
     python benchmarks/kernel_resources.py [--arch 90] [--kernel-size 3] [--dtype float32]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,12 +24,13 @@ def ptxas_report(ptx: Path, arch: int, ptxas: str) -> str:
     text = re.sub(r"^\.version \d+\.\d+", ".version 8.0", text, count=1, flags=re.M)
     clean = ptx.with_suffix(".clean.ptx")
     clean.write_text(text)
-    out = subprocess.run([ptxas, f"-arch=sm_{arch}", "-v", str(clean), "-o", "/dev/null"], capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [ptxas, f"-arch=sm_{arch}", "-v", str(clean), "-o", "/dev/null"], capture_output=True, text=True
+    )
     lines = out.stderr.splitlines()
     for i, line in enumerate(lines):  # the forward entry point, not the adjoint
         if "Compiling entry function" in line and "cuda_kernel_forward" in line:
-            parts = [l.split("ptxas info    :", 1)[-1].strip() for l in lines[i + 1:i + 4]]
+            parts = [l.split("ptxas info    :", 1)[-1].strip() for l in lines[i + 1 : i + 4]]
             return "; ".join(p for p in parts if p and not p.startswith("Function properties"))
     return out.stderr.strip().splitlines()[-1] if out.stderr.strip() else "no report"
 
@@ -51,8 +53,10 @@ def main() -> int:
     from sspn_ops.backends.warp import dilated_kernels as warp_kernels
 
     dtype = getattr(wp, args.dtype)
-    groups = {"dilated": warp_kernels.kernels(dtype, args.kernel_size, 1),
-              "deformable": deformable_warp_kernels.kernels(dtype, args.kernel_size)}
+    groups = {
+        "dilated": warp_kernels.kernels(dtype, args.kernel_size, 1),
+        "deformable": deformable_warp_kernels.kernels(dtype, args.kernel_size),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for group, ks in groups.items():
             for name, k in ks.items():

@@ -12,6 +12,7 @@ with their heads swapped for 1x1 convolutions, and eager inference with batch no
 
 Run on the GPU machine: python3 benchmarks/model_parts.py [--repeat 50]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,10 +25,11 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sspn_ops.ops.affinity import normalize_affinity  # noqa: E402
+from model_speed import inputs, set_tf32  # noqa: E402
+
 from sspn_ops.bench.harness import captured, cuda_event_times, machine_description, wall_times  # noqa: E402
 from sspn_ops.models import build_model, fold_batchnorm  # noqa: E402
-from model_speed import inputs, set_tf32  # noqa: E402
+from sspn_ops.ops.affinity import normalize_affinity  # noqa: E402
 
 
 def graph_ms(fn, device, repeat):
@@ -62,8 +64,11 @@ def experiments(device, repeat, rgb, sparse, mask) -> None:
             x = torch.randn(1, cin, 640 // s, 960 // s, device=device)
             for k, cout in ((3, 9), (1, 9), (3, 10), (3, 16)):
                 conv = nn.Conv2d(cin, cout, k, 1, k // 2).to(device).eval()
-                print(f"{tag} conv 1/{s} {cin}->{cout} {k}x{k}: {graph_ms(lambda: conv(x), device, repeat) * 1000:.0f} us",
-                      flush=True)
+                print(
+                    f"{tag} conv 1/{s} {cin}->{cout} {k}x{k}: "
+                    f"{graph_ms(lambda: conv(x), device, repeat) * 1000:.0f} us",
+                    flush=True,
+                )
         for name in ("sspn", "cspn"):
             for k in (3, 1):
                 model = build_model(name).to(device).eval()
@@ -78,8 +83,10 @@ def experiments(device, repeat, rgb, sparse, mask) -> None:
                         model(rgb, sparse, mask)
 
                 eager = statistics.median(wall_times(run, device, repeat, 3))
-                print(f"{tag} {name} heads {k}x{k}: eager {eager:.2f} ms, graph {graph_ms(run, device, repeat):.2f} ms",
-                      flush=True)
+                print(
+                    f"{tag} {name} heads {k}x{k}: eager {eager:.2f} ms, graph {graph_ms(run, device, repeat):.2f} ms",
+                    flush=True,
+                )
             base = build_model(name).to(device).eval()
             for label, m in (("plain", base), ("BN folded", fold_batchnorm(base))):
 
@@ -95,8 +102,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=50)
     p.add_argument("--layouts", action="store_true", help="also time the models in channels_last (plain and BN folded)")
-    p.add_argument("--experiments", action="store_true",
-                   help="time 1x1 against 3x3 heads and eager BN folding instead of the parts")
+    p.add_argument(
+        "--experiments",
+        action="store_true",
+        help="time 1x1 against 3x3 heads and eager BN folding instead of the parts",
+    )
     args = p.parse_args()
     device = torch.device("cuda")
     torch.backends.cudnn.benchmark = True
@@ -112,8 +122,10 @@ def main() -> None:
             model = build_model(name).to(device).eval()
             with torch.no_grad():
                 feats = model.backbone(rgb, sparse * mask)
-            rows = {"whole model": lambda: model(rgb, sparse, mask),
-                    "backbone": lambda: model.backbone(rgb, sparse * mask)}
+            rows = {
+                "whole model": lambda: model(rgb, sparse, mask),
+                "backbone": lambda: model.backbone(rgb, sparse * mask),
+            }
             if name == "sspn":
                 rows["heads (all, + TGASS, sigmoid)"] = lambda: sspn_heads(model, feats)
                 rows["init head 1/8"] = lambda: model.init_head(feats[8])
@@ -129,15 +141,15 @@ def main() -> None:
                 times["backbone, channels_last"] = graph_ms(lambda: cl.backbone(r, s_ * m), device, args.repeat)
                 fcl = fold_batchnorm(cl)
                 times["whole model, channels_last, BN folded"] = graph_ms(lambda: fcl(r, s_, m), device, args.repeat)
-                del cl, fcl
+                cl = fcl = None
             folded = fold_batchnorm(model)
             times["whole model, BN folded"] = graph_ms(lambda: folded(rgb, sparse, mask), device, args.repeat)
-            del folded
+            folded = None
             heads = times.get("heads (all, + TGASS, sigmoid)", times.get("head 1/1"))
             times["propagation (whole - backbone - heads)"] = times["whole model"] - times["backbone"] - heads
             for k, v in times.items():
                 print(f"{tag:5s} {name:5s} {k:42s} {v:8.3f} ms", flush=True)
-            del model, feats
+            model = feats = None  # frees them before the next model (the closures hold the names)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ run the model), for a graph over its warm-up runs and capture; on the CPU the gr
 resident set over the call (weights excluded). Training (eager, once per precision among
 --configs): images/s of forward, multi-scale L1 loss, backward and Adam step at batch --train-batch.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sspn_ops.bench.harness import captured, machine_description, one_line, sync, wall_times  # noqa: E402
 from sspn_ops.bench.arguments import csv_choices  # noqa: E402
+from sspn_ops.bench.harness import captured, machine_description, one_line, sync, wall_times  # noqa: E402
 from sspn_ops.bench.memory import peak_memory  # noqa: E402
 from sspn_ops.models import MODELS, build_model  # noqa: E402
 from sspn_ops.training.loop import train_step  # noqa: E402
@@ -94,7 +95,7 @@ def inference(name, backend, args, device, graph=False):
         with peak_memory(device) as peak:
             run()
         mib = peak.mib
-    del model, fn
+    model = fn = None  # frees the weights and graph before the next row (the closures hold the names)
     return {**row, "ms": seconds * 1000, "fps": args.batch / seconds, "peak_mib": mib}
 
 
@@ -154,13 +155,25 @@ def main() -> int:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--ops", default="fused,reference", help="fused (backend=None), reference")
-    p.add_argument("--configs", type=parse_configs, default=None,
-                   help=f"comma list of inference configurations, one table each, from {','.join(CONFIGS)} "
-                        "(default eager-fp32, or what --graph/--tf32 name)")
-    p.add_argument("--graph", action="store_true", help="shorthand for --configs graph-fp32 (graph-tf32 with --tf32): "
-                                                        "time the replay of a CUDA graph of the inference call")
-    p.add_argument("--tf32", action="store_true", help="shorthand for --configs eager-tf32 (graph-tf32 with --graph): "
-                                                       "allow TF32 convolutions and matmuls on CUDA")
+    p.add_argument(
+        "--configs",
+        type=parse_configs,
+        default=None,
+        help=f"comma list of inference configurations, one table each, from {','.join(CONFIGS)} "
+        "(default eager-fp32, or what --graph/--tf32 name)",
+    )
+    p.add_argument(
+        "--graph",
+        action="store_true",
+        help="shorthand for --configs graph-fp32 (graph-tf32 with --tf32): "
+        "time the replay of a CUDA graph of the inference call",
+    )
+    p.add_argument(
+        "--tf32",
+        action="store_true",
+        help="shorthand for --configs eager-tf32 (graph-tf32 with --graph): "
+        "allow TF32 convolutions and matmuls on CUDA",
+    )
     p.add_argument("--repeat", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--threads", type=int, default=None)
@@ -170,15 +183,20 @@ def main() -> int:
     p.add_argument("--train-width", type=int, default=608)
     p.add_argument("--amp", choices=("off", "bf16", "fp16"), default="off", help="autocast for the training throughput")
     p.add_argument("--json", help="also write the results here")
-    p.add_argument("--profile", action="store_true",
-                   help="instead of timing: torch.profiler of 5 eager inference calls per model with our ops, "
-                        "the 20 ops that take the most device time (where SSPN and CSPN differ)")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="instead of timing: torch.profiler of 5 eager inference calls per model with our ops, "
+        "the 20 ops that take the most device time (where SSPN and CSPN differ)",
+    )
     args = p.parse_args()
     if args.configs is None:
         args.configs = [f"{'graph' if args.graph else 'eager'}-{'tf32' if args.tf32 else 'fp32'}"]
     elif args.graph or args.tf32:
-        p.error(f"--configs {','.join(args.configs)} with --graph/--tf32: name the mode and precision of each "
-                "configuration in --configs instead (e.g. graph-tf32)")
+        p.error(
+            f"--configs {','.join(args.configs)} with --graph/--tf32: name the mode and precision of each "
+            "configuration in --configs instead (e.g. graph-tf32)"
+        )
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -205,8 +223,10 @@ def main() -> int:
             continue
         if device.type == "cuda":
             set_tf32(tf32)
-        title = (f"{args.width}x{args.height} B={args.batch} inference, {'CUDA graph' if graph else 'eager'}, "
-                 f"{precision_name(tf32)}, on {machine}")
+        title = (
+            f"{args.width}x{args.height} B={args.batch} inference, {'CUDA graph' if graph else 'eager'}, "
+            f"{precision_name(tf32)}, on {machine}"
+        )
         print(title)
         print(f"{'model':6} {'ops':9} {'ms':>9} {'fps':>8} {'peak MiB':>9}", flush=True)
         rows = []
@@ -234,14 +254,19 @@ def main() -> int:
         for tf32 in precisions:
             if device.type == "cuda":
                 set_tf32(tf32)
-            print(f"training throughput, B={args.train_batch} {args.train_width}x{args.train_height}, amp {args.amp}, "
-                  f"{precision_name(tf32)}:", flush=True)
+            print(
+                f"training throughput, B={args.train_batch} {args.train_width}x{args.train_height}, amp {args.amp}, "
+                f"{precision_name(tf32)}:",
+                flush=True,
+            )
             for name in models:
                 r = training(name, args, device)
                 train_rows.append({**r, "precision": precision_name(tf32)})
                 print(f"{name:6} {r['images_per_s']:8.2f} images/s ({r['ms_per_step']:.0f} ms/step)", flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine, "configs": tables, "training": train_rows}, indent=2))
+        Path(args.json).write_text(
+            json.dumps({"machine": machine, "configs": tables, "training": train_rows}, indent=2)
+        )
     return 0
 
 

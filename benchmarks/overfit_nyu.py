@@ -9,6 +9,7 @@ centre-cropped to 416x544 (the 425x560 frame cannot take the paper's 448x608) an
 batch 4, Adam 1e-3 with the 0.85 decay per epoch (an epoch is 30 passes over the frames here).
 Prints the loss ratio (mean of the first 10 steps / mean of the last 10).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,17 +36,47 @@ def main() -> int:
         print(f"no NYUv2 .h5 frames under {SHARED}", file=sys.stderr)
         return 2
     # The command a user runs, in a process of its own (the benchmarks never import the CLI).
-    rc = subprocess.call([sys.executable, "-m", "sspn_ops", "train", "--model", args.model, "--train", *map(str, files), "--crop", "416,544", "--size", args.size,
-              "--sampling", "keypoint", "--no-augment", "--repeat", "30", "--batch-size", "4",
-              "--epochs", str(-(-args.steps // 30)), "--max-steps", str(args.steps), "--device", args.device,
-              "--out", str(Path(args.out).resolve())], cwd=ROOT)
+    rc = subprocess.call(
+        [
+            sys.executable,
+            "-m",
+            "sspn_ops",
+            "train",
+            "--model",
+            args.model,
+            "--train",
+            *map(str, files),
+            "--crop",
+            "416,544",
+            "--size",
+            args.size,
+            "--sampling",
+            "keypoint",
+            "--no-augment",
+            "--repeat",
+            "30",
+            "--batch-size",
+            "4",
+            "--epochs",
+            str(-(-args.steps // 30)),
+            "--max-steps",
+            str(args.steps),
+            "--device",
+            args.device,
+            "--out",
+            str(Path(args.out).resolve()),
+        ],
+        cwd=ROOT,
+    )
     if rc:
         return rc
     with open(Path(args.out) / "train_log.csv") as f:
         losses = [float(r["loss"]) for r in csv.DictReader(f)]
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
-    print(f"{len(losses)} steps on {len(files)} frames at {args.size}: loss {first:.4f} (first 10) -> {last:.4f} "
-          f"(last 10), ratio {first / last:.1f}x (target >= 5x)")
+    print(
+        f"{len(losses)} steps on {len(files)} frames at {args.size}: loss {first:.4f} (first 10) -> {last:.4f} "
+        f"(last 10), ratio {first / last:.1f}x (target >= 5x)"
+    )
     return 0
 
 

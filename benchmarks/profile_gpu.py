@@ -8,6 +8,7 @@ that the next optimisation targets the right one. Run on the GPU machine:
 
 Prints one row per kernel name: launches per run, mean and total microseconds per run.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,7 @@ def main() -> None:
     args = ap.parse_args()
     device = torch.device("cuda")
     wl = WORKLOADS[args.workload]
-    inputs = wl.make_inputs(args.batch, args.height, args.width, device=device,
-                            requires_grad=args.mode != "forward")
+    inputs = wl.make_inputs(args.batch, args.height, args.width, device=device, requires_grad=args.mode != "forward")
     step = make_step(wl, args.impl, args.mode, inputs, device)
     for _ in range(3):
         step()
@@ -50,8 +50,10 @@ def main() -> None:
             totals[name][1] += ev.device_time_total if hasattr(ev, "device_time_total") else ev.cuda_time_total
     rows = sorted(totals.items(), key=lambda kv: -kv[1][1])
     grand = sum(v[1] for v in totals.values()) / args.runs
-    print(f"{args.impl} {args.workload} {args.mode} {args.batch}x{args.height}x{args.width} on "
-          f"{torch.cuda.get_device_name()}: {grand:.1f} us of kernels per run")
+    print(
+        f"{args.impl} {args.workload} {args.mode} {args.batch}x{args.height}x{args.width} on "
+        f"{torch.cuda.get_device_name()}: {grand:.1f} us of kernels per run"
+    )
     print(f"{'kernel':70s} {'launches':>8s} {'mean us':>8s} {'us/run':>8s}")
     for name, (n, us) in rows:
         print(f"{name:70s} {n / args.runs:8.1f} {us / n:8.2f} {us / args.runs:8.1f}")

@@ -13,6 +13,7 @@ cache, so that no compiled module is shared between variants.
 Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,128x8,512x2,256x8,256x2]
         [--compiled]  (also torch.compile of the reference at each scale: four compiles)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,13 @@ def level_inputs(H, W, device):
 
     g = torch.Generator().manual_seed(0)
     mask = (torch.rand(1, 1, H, W, generator=g) < 0.01).float()
-    ts = (1 + 9 * torch.rand(1, 1, H, W, generator=g), normalize_affinity(torch.randn(1, 8, H, W, generator=g), "tgass"),
-          torch.rand(1, 1, H, W, generator=g), (1 + 9 * torch.rand(1, 1, H, W, generator=g)) * mask, mask)
+    ts = (
+        1 + 9 * torch.rand(1, 1, H, W, generator=g),
+        normalize_affinity(torch.randn(1, 8, H, W, generator=g), "tgass"),
+        torch.rand(1, 1, H, W, generator=g),
+        (1 + 9 * torch.rand(1, 1, H, W, generator=g)) * mask,
+        mask,
+    )
     return [t.to(device) for t in ts]
 
 
@@ -63,8 +69,16 @@ def measure(prop) -> list[dict]:
 
         def once():
             with torch.no_grad():
-                prop(x, aff, kernel_size=3, dilation=d, iterations=STEPS, confidence=conf, sparse=sparse,
-                     sparse_weight=sw)
+                prop(
+                    x,
+                    aff,
+                    kernel_size=3,
+                    dilation=d,
+                    iterations=STEPS,
+                    confidence=conf,
+                    sparse=sparse,
+                    sparse_weight=sw,
+                )
 
         us = graph_ms(once, device) * 1000 / (REPS * STEPS)
         rows.append({"H": H, "W": W, "dilation": d, "us_per_step": us, "GBps": PLANES * H * W * 4 / (us * 1e3)})
@@ -89,8 +103,8 @@ def child(variant: str) -> None:
     block, blocks = (int(v) for v in shape.split("x"))
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_{variant}"
     wp.config.quiet = True
-    from sspn_ops.backends.warp import dilated_kernels as wk
     from sspn_ops import dilated_propagate
+    from sspn_ops.backends.warp import dilated_kernels as wk
 
     wk.FORWARD_PIXELS = int(pixels or 1)
     wk.BLOCK = block
@@ -102,9 +116,12 @@ def child(variant: str) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--variants", default="256x4,128x8,512x2,256x8,256x2",
-                    help="threads x minimum blocks per multiprocessor [p pixels per thread of the forward step]; "
-                         "256x4 (one pixel) is the shipped one")
+    ap.add_argument(
+        "--variants",
+        default="256x4,128x8,512x2,256x8,256x2",
+        help="threads x minimum blocks per multiprocessor [p pixels per thread of the forward step]; "
+        "256x4 (one pixel) is the shipped one",
+    )
     ap.add_argument("--compiled", action="store_true", help="also torch.compile(reference) at each scale")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -115,12 +132,18 @@ def main() -> int:
     for v in variants:
         shape, _, pixels = v.partition("p")
         parts = shape.split("x")
-        if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts) or not (pixels == "" or pixels.isdigit()):
+        if (
+            len(parts) != 2
+            or not all(p.isdigit() and int(p) > 0 for p in parts)
+            or not (pixels == "" or pixels.isdigit())
+        ):
             ap.error(f"--variants: {v!r} is not THREADSxBLOCKS[pPIXELS] (e.g. 256x4 or 256x2p2)")
     import torch
 
-    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}; SSPN scales, B=1 fp32, {STEPS} steps x {REPS} "
-          f"per graph; device-to-device copy {copy_GBps():.0f} GB/s")
+    print(
+        f"{torch.cuda.get_device_name()}, torch {torch.__version__}; SSPN scales, B=1 fp32, {STEPS} steps x {REPS} "
+        f"per graph; device-to-device copy {copy_GBps():.0f} GB/s"
+    )
     table = {}
     for v in variants:
         env = dict(os.environ, PYTHONPATH=f"{ROOT}:{os.environ.get('PYTHONPATH', '')}")

@@ -5,10 +5,11 @@ prints the same comparison as one table.
 
     pytest benchmarks/test_bench_models.py --benchmark-only --bench-device cuda
 """
+
 import pytest
 import torch
-
 from model_speed import inputs
+
 from sspn_ops.bench.harness import sync
 from sspn_ops.bench.memory import peak_memory
 from sspn_ops.models import MODELS, build_model

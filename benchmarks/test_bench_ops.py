@@ -4,14 +4,16 @@ Workloads from sspn_ops.bench.workloads (the SSPN schedule and CSPN's 24 iterati
 forward+backward. Peak memory of one extra run is stored in each benchmark's extra_info
 (``--benchmark-json`` keeps it). Compare rows of one run only: the machines are shared.
 """
+
 import pytest
 import torch
 
 from sspn_ops.backends.registry import BACKENDS
-from sspn_ops.bench.harness import MODES, make_step
 from sspn_ops.bench.call_cost import call_table, first_call
+from sspn_ops.bench.harness import MODES, make_step
 from sspn_ops.bench.memory import peak_memory
 from sspn_ops.bench.workloads import WORKLOADS
+
 
 def _impls():
     fused = [n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None]
@@ -32,8 +34,13 @@ def test_propagation(benchmark, bench_config, workload, mode, impl):
     if base == "warp" and device.type == "cpu":
         pytest.skip("Warp's CPU device is serial: a test device, not one to benchmark")
     wl = WORKLOADS[workload]
-    inputs = wl.make_inputs(bench_config["batch"], bench_config["height"], bench_config["width"], device=device,
-                            requires_grad=(mode != "forward"))
+    inputs = wl.make_inputs(
+        bench_config["batch"],
+        bench_config["height"],
+        bench_config["width"],
+        device=device,
+        requires_grad=(mode != "forward"),
+    )
     raw = make_step(wl, impl, mode, inputs, device)
 
     def once():
@@ -44,8 +51,15 @@ def test_propagation(benchmark, bench_config, workload, mode, impl):
     once()  # compile / warm up outside the timing
     with peak_memory(device) as mem:
         once()
-    benchmark.extra_info.update({"workload": workload, "mode": mode, "impl": impl, "extra_peak_mib": mem.mib,
-                                 "shape": f"{bench_config['batch']}x{bench_config['height']}x{bench_config['width']}"})
+    benchmark.extra_info.update(
+        {
+            "workload": workload,
+            "mode": mode,
+            "impl": impl,
+            "extra_peak_mib": mem.mib,
+            "shape": f"{bench_config['batch']}x{bench_config['height']}x{bench_config['width']}",
+        }
+    )
     rounds = 3 if impl == "reference" else 10
     benchmark.pedantic(once, rounds=rounds, warmup_rounds=1, iterations=1)
 

@@ -9,6 +9,7 @@ is timed separately, without the profiler.
 
     python benchmarks/train_step_profile.py [--batch 6 --height 448 --width 608 --steps 5]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,8 +27,15 @@ from sspn_ops.models import build_model  # noqa: E402
 from sspn_ops.training.loop import train_step  # noqa: E402
 
 # Kernel names of the op (Warp names kernels after their Python function, plus a hash).
-PROPAGATION_KERNELS = ("forward_step", "backward_step", "accumulate", "centre_weight", "confidence_grad",
-                       "apply_confidence", "blend_")
+PROPAGATION_KERNELS = (
+    "forward_step",
+    "backward_step",
+    "accumulate",
+    "centre_weight",
+    "confidence_grad",
+    "apply_confidence",
+    "blend_",
+)
 
 
 def _inputs(B, H, W, device, points=800, seed=0):
@@ -83,11 +91,15 @@ def main() -> int:
     prop = sum(us for name, us in totals.items() if any(k in name for k in PROPAGATION_KERNELS))
     total = sum(totals.values())
     precision = "TF32" if args.tf32 else "strict fp32"
-    print(f"{args.model} training step, B={args.batch} {args.width}x{args.height}, {precision}, on "
-          f"{torch.cuda.get_device_name()}, torch {torch.__version__}")
+    print(
+        f"{args.model} training step, B={args.batch} {args.width}x{args.height}, {precision}, on "
+        f"{torch.cuda.get_device_name()}, torch {torch.__version__}"
+    )
     print(f"wall time per step: median {statistics.median(walls):.2f} ms ({len(walls)} steps, no profiler)")
-    print(f"GPU kernel time per step: {total / args.steps / 1e3:.2f} ms, of which propagation "
-          f"{prop / args.steps / 1e3:.3f} ms ({100 * prop / total:.2f}%)")
+    print(
+        f"GPU kernel time per step: {total / args.steps / 1e3:.2f} ms, of which propagation "
+        f"{prop / args.steps / 1e3:.3f} ms ({100 * prop / total:.2f}%)"
+    )
     print(f"{'kernel':70s} {'ms/step':>8s}")
     for name, us in sorted(totals.items(), key=lambda kv: -kv[1])[:15]:
         short = name if len(name) < 70 else name[:67] + "..."

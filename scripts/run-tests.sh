@@ -1,5 +1,13 @@
 #!/usr/bin/env bash
-# The test suite (arguments are passed on to pytest).
-SSPN_EXTRA="pytest>=7 pytest-benchmark>=4 opencv-python-headless matplotlib h5py warp-lang==1.19.0" source "$(dirname "$0")/_env.sh"
+# The test suite (arguments are passed on to pytest), after the style checks: ruff (lint and
+# format, configured in pyproject.toml) and clang-format (.clang-format) on the C++ sources.
+# A style failure is reported and fails the command, but the tests still run.
+SSPN_EXTRA="pytest>=7 pytest-benchmark>=4 opencv-python-headless matplotlib h5py warp-lang==1.19.0 ruff==0.17.7 clang-format==19.1.7" source "$(dirname "$0")/_env.sh"
 cd "$ROOT"
-exec "$VENV/bin/python" -m pytest tests "$@"
+style=0
+"$VENV/bin/ruff" check --quiet . || style=1
+"$VENV/bin/ruff" format --check --quiet . || style=1
+find csrc python tests/cpp -name '*.cpp' -o -name '*.h' | LC_ALL=C sort | xargs "$VENV/bin/clang-format" --dry-run --Werror || style=1
+[ "$style" = 0 ] || echo "[sspn_ops] style checks failed (fix: .venv/bin/ruff format . && .venv/bin/ruff check --fix .; clang-format -i on the C++ files)" >&2
+"$VENV/bin/python" -m pytest tests "$@" || exit $?
+exit "$style"

@@ -6,16 +6,17 @@
 Importing this package loads the compiled CPU extension if it is built and compiles nothing;
 OpenCV and matplotlib (depth completion, figures) are imported only when used.
 """
+
 from . import nn
-from .spec import reference
-from .ops.affinity import normalize_affinity
 from .backends.registry import available_backends
 from .completion.core import complete_depth
-from .ops.deformable import deformable_propagate
-from .metrics import depth_metrics
-from .ops.dilated import dilated_propagate
 from .completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
+from .metrics import depth_metrics
+from .ops.affinity import normalize_affinity
+from .ops.deformable import deformable_propagate
+from .ops.dilated import dilated_propagate
 from .ops.schedule import coarse_to_fine_propagate, pool_sparse
+from .spec import reference
 
 __version__ = "0.1.0"
 

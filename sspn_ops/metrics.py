@@ -14,6 +14,7 @@ For prediction p and ground truth g (metres), over the N valid pixels of each im
 A prediction <= 0 counts as a ratio of infinity for δτ (it is never within any τ), and its
 inverse depth is taken as 0 for iRMSE/iMAE (KITTI's devkit clamps the same way).
 """
+
 from __future__ import annotations
 
 from typing import Optional, Union
@@ -22,11 +23,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-THRESHOLDS = {"d102": 1.02, "d105": 1.05, "d110": 1.10, "d125": 1.25, "d125_2": 1.25 ** 2, "d125_3": 1.25 ** 3}
+THRESHOLDS = {"d102": 1.02, "d105": 1.05, "d110": 1.10, "d125": 1.25, "d125_2": 1.25**2, "d125_3": 1.25**3}
 NAMES = ("rmse", "mae", "rel", *THRESHOLDS, "rmse_mm", "mae_mm", "irmse", "imae")
-LABELS = {"rmse": "RMSE m", "mae": "MAE m", "rel": "REL", "d102": "δ1.02 %", "d105": "δ1.05 %", "d110": "δ1.10 %",
-          "d125": "δ1.25 %", "d125_2": "δ1.25² %", "d125_3": "δ1.25³ %", "rmse_mm": "RMSE mm", "mae_mm": "MAE mm",
-          "irmse": "iRMSE 1/km", "imae": "iMAE 1/km"}
+LABELS = {
+    "rmse": "RMSE m",
+    "mae": "MAE m",
+    "rel": "REL",
+    "d102": "δ1.02 %",
+    "d105": "δ1.05 %",
+    "d110": "δ1.10 %",
+    "d125": "δ1.25 %",
+    "d125_2": "δ1.25² %",
+    "d125_3": "δ1.25³ %",
+    "rmse_mm": "RMSE mm",
+    "mae_mm": "MAE mm",
+    "irmse": "iRMSE 1/km",
+    "imae": "iMAE 1/km",
+}
 
 ArrayLike = Union[Tensor, np.ndarray]
 
@@ -46,8 +59,9 @@ def _as_batch(name: str, value: ArrayLike) -> Tensor:
     raise ValueError(f"{name} must be (H,W), (B,H,W) or (B,1,H,W), got shape {tuple(value.shape)}")
 
 
-def depth_metrics(pred: ArrayLike, gt: ArrayLike, mask: Optional[ArrayLike] = None,
-                  *, reduce: bool = True) -> dict[str, Union[float, Tensor]]:
+def depth_metrics(
+    pred: ArrayLike, gt: ArrayLike, mask: Optional[ArrayLike] = None, *, reduce: bool = True
+) -> dict[str, Union[float, Tensor]]:
     """Computes every metric of the module docstring.
 
     Args:
@@ -78,24 +92,33 @@ def depth_metrics(pred: ArrayLike, gt: ArrayLike, mask: Optional[ArrayLike] = No
         return (torch.where(valid, t, torch.zeros_like(t))).flatten(1).sum(1) / n
 
     err = safe_p - safe_g
-    out: dict[str, Tensor] = {"rmse": mean(err ** 2).sqrt(), "mae": mean(err.abs()), "rel": mean(err.abs() / safe_g)}
+    out: dict[str, Tensor] = {"rmse": mean(err**2).sqrt(), "mae": mean(err.abs()), "rel": mean(err.abs() / safe_g)}
     pos = safe_p > 0
-    ratio = torch.where(pos, torch.maximum(safe_p / safe_g, safe_g / torch.where(pos, safe_p, torch.ones_like(safe_p))),
-                        torch.full_like(safe_p, float("inf")))
+    ratio = torch.where(
+        pos,
+        torch.maximum(safe_p / safe_g, safe_g / torch.where(pos, safe_p, torch.ones_like(safe_p))),
+        torch.full_like(safe_p, float("inf")),
+    )
     for name, tau in THRESHOLDS.items():
         out[name] = 100.0 * mean((ratio < tau).to(torch.float64))
     out["rmse_mm"] = 1000.0 * out["rmse"]
     out["mae_mm"] = 1000.0 * out["mae"]
-    inv_err = torch.where(pos, 1000.0 / torch.where(pos, safe_p, torch.ones_like(safe_p)), torch.zeros_like(safe_p)) - 1000.0 / safe_g
-    out["irmse"] = mean(inv_err ** 2).sqrt()
+    inv_err = (
+        torch.where(pos, 1000.0 / torch.where(pos, safe_p, torch.ones_like(safe_p)), torch.zeros_like(safe_p))
+        - 1000.0 / safe_g
+    )
+    out["irmse"] = mean(inv_err**2).sqrt()
     out["imae"] = mean(inv_err.abs())
     if not reduce:
         return out
     return {k: float(val.mean()) for k, val in out.items()}
 
 
-def format_metrics_table(rows: dict[str, dict[str, float]], names: tuple[str, ...] = ("rel", "rmse", "mae", "d102", "d105", "d110", "d125"),
-                         extra: Optional[dict[str, dict[str, str]]] = None) -> str:
+def format_metrics_table(
+    rows: dict[str, dict[str, float]],
+    names: tuple[str, ...] = ("rel", "rmse", "mae", "d102", "d105", "d110", "d125"),
+    extra: Optional[dict[str, dict[str, str]]] = None,
+) -> str:
     """Formats ``{row label: metrics}`` (and optional extra string columns) as a plain-text table."""
     extra = extra or {}
     extra_cols = list(dict.fromkeys(c for e in extra.values() for c in e))

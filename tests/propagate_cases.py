@@ -1,10 +1,10 @@
 """The shared table of propagation cases every backend is checked on, and input builders."""
+
 from __future__ import annotations
 
 import itertools
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -29,21 +29,29 @@ class Case:
 
     @property
     def id(self) -> str:
-        return (f"k{self.kernel_size}d{self.dilation}t{self.iterations}c{self.channels}b{self.batch}"
-                f"_{self.height}x{self.width}_{'K' if self.centre_given else 'K-1'}"
-                f"_{'q' if self.confidence else 'noq'}_{'s' if self.sparse else 'nos'}"
-                f"_{self.center}_{self.padding}_{self.inject}")
+        return (
+            f"k{self.kernel_size}d{self.dilation}t{self.iterations}c{self.channels}b{self.batch}"
+            f"_{self.height}x{self.width}_{'K' if self.centre_given else 'K-1'}"
+            f"_{'q' if self.confidence else 'noq'}_{'s' if self.sparse else 'nos'}"
+            f"_{self.center}_{self.padding}_{self.inject}"
+        )
 
     def options(self) -> dict:
-        return dict(kernel_size=self.kernel_size, dilation=self.dilation, iterations=self.iterations,
-                    center=self.center, padding=self.padding, inject=self.inject)
+        return dict(
+            kernel_size=self.kernel_size,
+            dilation=self.dilation,
+            iterations=self.iterations,
+            center=self.center,
+            padding=self.padding,
+            inject=self.inject,
+        )
 
 
 def make_inputs(case: Case, dtype=torch.float64, device="cpu", seed: int = 0, requires_grad: bool = False) -> dict:
     """Random inputs for `case`: affinities kept small enough that propagation stays bounded."""
     g = torch.Generator().manual_seed(seed)
     B, C, H, W = case.batch, case.channels, case.height, case.width
-    kk = case.kernel_size ** 2
+    kk = case.kernel_size**2
     K = kk if case.centre_given else kk - 1
     sign = torch.where(torch.rand(B, K, H, W, generator=g) < 0.2, -1.0, 1.0)
     t = {
@@ -52,17 +60,29 @@ def make_inputs(case: Case, dtype=torch.float64, device="cpu", seed: int = 0, re
         "confidence": torch.rand(B, 1, H, W, generator=g) if case.confidence else None,
         "sparse": torch.randn(B, C, H, W, generator=g) if case.sparse else None,
         # Some pixels fully replaced (weight 1), some untouched (0), some in between.
-        "sparse_weight": (torch.rand(B, 1, H, W, generator=g) * (torch.rand(B, 1, H, W, generator=g) < 0.4)).clamp(max=1.0)
-        if case.sparse else None,
+        "sparse_weight": (torch.rand(B, 1, H, W, generator=g) * (torch.rand(B, 1, H, W, generator=g) < 0.4)).clamp(
+            max=1.0
+        )
+        if case.sparse
+        else None,
     }
     if case.sparse:
         t["sparse_weight"][..., 0, 0] = 1.0
-    return {k: None if v is None else v.to(device=device, dtype=dtype).requires_grad_(requires_grad) for k, v in t.items()}
+    return {
+        k: None if v is None else v.to(device=device, dtype=dtype).requires_grad_(requires_grad) for k, v in t.items()
+    }
 
 
 def call(fn, inputs: dict, case: Case, **extra):
-    return fn(inputs["x"], inputs["affinity"], confidence=inputs["confidence"], sparse=inputs["sparse"],
-              sparse_weight=inputs["sparse_weight"], **case.options(), **extra)
+    return fn(
+        inputs["x"],
+        inputs["affinity"],
+        confidence=inputs["confidence"],
+        sparse=inputs["sparse"],
+        sparse_weight=inputs["sparse_weight"],
+        **case.options(),
+        **extra,
+    )
 
 
 def tensors(inputs: dict) -> list:
@@ -74,7 +94,7 @@ def _option_cases() -> list[Case]:
     geometry = [
         dict(kernel_size=3, dilation=1, channels=1, height=9, width=8),
         dict(kernel_size=3, dilation=2, channels=2, height=7, width=11),
-        dict(kernel_size=3, dilation=5, channels=3, height=6, width=5),     # reach beyond the image
+        dict(kernel_size=3, dilation=5, channels=3, height=6, width=5),  # reach beyond the image
         dict(kernel_size=5, dilation=1, channels=1, height=8, width=9),
         dict(kernel_size=5, dilation=3, channels=2, height=10, width=4),
         dict(kernel_size=7, dilation=1, channels=1, height=7, width=7),
@@ -82,9 +102,27 @@ def _option_cases() -> list[Case]:
     ]
     out = []
     for geo, (centre_given, conf, sparse, center, padding, inject) in itertools.product(
-        geometry, itertools.product([False, True], [False, True], [False, True], ["current", "initial"], ["zeros", "replicate"], ["after", "before"])
+        geometry,
+        itertools.product(
+            [False, True],
+            [False, True],
+            [False, True],
+            ["current", "initial"],
+            ["zeros", "replicate"],
+            ["after", "before"],
+        ),
     ):
-        out.append(Case(centre_given=centre_given, confidence=conf, sparse=sparse, center=center, padding=padding, inject=inject, **geo))
+        out.append(
+            Case(
+                centre_given=centre_given,
+                confidence=conf,
+                sparse=sparse,
+                center=center,
+                padding=padding,
+                inject=inject,
+                **geo,
+            )
+        )
     return out
 
 
@@ -93,10 +131,52 @@ OPTION_CASES = _option_cases()
 # Larger images where several steps are fused per sweep and bands meet (csrc/propagate/schedule.h).
 FUSED_CASES = [
     Case(kernel_size=3, dilation=1, iterations=8, channels=1, batch=1, height=64, width=40),
-    Case(kernel_size=3, dilation=2, iterations=7, channels=2, batch=3, height=50, width=21, centre_given=True, center="initial", padding="replicate", inject="before"),
-    Case(kernel_size=5, dilation=1, iterations=9, channels=1, batch=1, height=41, width=37, confidence=False, padding="replicate"),
-    Case(kernel_size=3, dilation=3, iterations=12, channels=1, batch=2, height=97, width=13, sparse=False, inject="before"),
-    Case(kernel_size=7, dilation=1, iterations=5, channels=2, batch=1, height=30, width=70, centre_given=True, center="initial"),
+    Case(
+        kernel_size=3,
+        dilation=2,
+        iterations=7,
+        channels=2,
+        batch=3,
+        height=50,
+        width=21,
+        centre_given=True,
+        center="initial",
+        padding="replicate",
+        inject="before",
+    ),
+    Case(
+        kernel_size=5,
+        dilation=1,
+        iterations=9,
+        channels=1,
+        batch=1,
+        height=41,
+        width=37,
+        confidence=False,
+        padding="replicate",
+    ),
+    Case(
+        kernel_size=3,
+        dilation=3,
+        iterations=12,
+        channels=1,
+        batch=2,
+        height=97,
+        width=13,
+        sparse=False,
+        inject="before",
+    ),
+    Case(
+        kernel_size=7,
+        dilation=1,
+        iterations=5,
+        channels=2,
+        batch=1,
+        height=30,
+        width=70,
+        centre_given=True,
+        center="initial",
+    ),
     Case(kernel_size=3, dilation=5, iterations=8, channels=1, batch=1, height=120, width=80),
 ]
 
@@ -106,7 +186,7 @@ EDGE_CASES = [
     Case(height=1, width=1),
     Case(height=1, width=7, padding="replicate"),
     Case(height=6, width=1, dilation=2, padding="replicate", inject="before"),
-    Case(kernel_size=7, dilation=5, height=3, width=4),       # H, W far below k*d
+    Case(kernel_size=7, dilation=5, height=3, width=4),  # H, W far below k*d
     Case(kernel_size=5, dilation=2, height=2, width=2, padding="replicate", centre_given=True),
     Case(batch=0),
     Case(channels=0),
@@ -115,7 +195,9 @@ EDGE_CASES = [
 
 def fast_backends(device_type: str = "cpu") -> list[str]:
     """Every backend other than the reference that runs on `device_type` here."""
-    return [n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None and b.runs_on(device_type)]
+    return [
+        n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None and b.runs_on(device_type)
+    ]
 
 
 def bilinear_dcn(img, y, x):

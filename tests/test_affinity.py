@@ -6,7 +6,7 @@ from sspn_ops import normalize_affinity
 
 def test_tgass_matches_nlspn_formula_by_hand():
     raw = torch.tensor([0.3, -2.0, 1.0, 0.0, 5.0, -0.1, 0.2, 0.7]).view(1, 8, 1, 1)
-    a = torch.tanh(raw) / 4.0                     # default gamma: NLSPN's 0.5 * 8
+    a = torch.tanh(raw) / 4.0  # default gamma: NLSPN's 0.5 * 8
     total = a.abs().sum() + 1e-4
     want = a / max(total.item(), 1.0)
     torch.testing.assert_close(normalize_affinity(raw, "tgass"), want)
@@ -41,10 +41,13 @@ def test_gradients_flow():
     assert raw.grad is not None and torch.isfinite(raw.grad).all()
 
 
-@pytest.mark.parametrize("kwargs,exc,match", [
-    (dict(method="l2"), ValueError, r"method must be one of \('tgass', 'abs', 'softmax'\), got 'l2'"),
-    (dict(method="tgass", gamma=0.0), ValueError, r"gamma must be > 0, got 0.0"),
-])
+@pytest.mark.parametrize(
+    "kwargs,exc,match",
+    [
+        (dict(method="l2"), ValueError, r"method must be one of \('tgass', 'abs', 'softmax'\), got 'l2'"),
+        (dict(method="tgass", gamma=0.0), ValueError, r"gamma must be > 0, got 0.0"),
+    ],
+)
 def test_bad_arguments(kwargs, exc, match):
     with pytest.raises(exc, match=match):
         normalize_affinity(torch.zeros(1, 8, 2, 2), **kwargs)

@@ -1,8 +1,9 @@
 """Every backend against the reference, forward and every gradient, on one table of cases."""
+
 import pytest
 import torch
-
 from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, call, fast_backends, make_inputs, tensors
+
 from sspn_ops import dilated_propagate, reference
 
 BACKENDS = fast_backends("cpu")
@@ -25,7 +26,9 @@ def test_forward_and_gradients_float64(backend, case):
     out = call(dilated_propagate, inputs, case, backend=backend)
     assert out.shape == ref.shape and out.dtype == ref.dtype
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
-    for name, g_ref, g_out in zip([k for k, v in inputs.items() if v is not None], _grads(ref, inputs), _grads(out, inputs)):
+    for name, g_ref, g_out in zip(
+        [k for k, v in inputs.items() if v is not None], _grads(ref, inputs), _grads(out, inputs)
+    ):
         g_ref = torch.zeros_like(inputs[name]) if g_ref is None else g_ref
         assert g_out is not None, f"no gradient for {name}"
         torch.testing.assert_close(g_out, g_ref, rtol=0, atol=1e-9, msg=lambda m: f"gradient of {name}: {m}")
@@ -81,6 +84,8 @@ def test_gradients_when_sparse_inputs_need_none(backend, case):
     out = call(dilated_propagate, inputs, case, backend=backend)
     g = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=out.dtype)
     wrt = [inputs[k] for k in names]
-    for name, g_ref, g_out in zip(names, torch.autograd.grad(ref, wrt, g, allow_unused=True), torch.autograd.grad(out, wrt, g)):
+    for name, g_ref, g_out in zip(
+        names, torch.autograd.grad(ref, wrt, g, allow_unused=True), torch.autograd.grad(out, wrt, g)
+    ):
         g_ref = torch.zeros_like(inputs[name]) if g_ref is None else g_ref
         torch.testing.assert_close(g_out, g_ref, rtol=0, atol=1e-9, msg=lambda m: f"gradient of {name}: {m}")

@@ -1,19 +1,25 @@
 """Bad input raises ValueError or TypeError naming the argument and the value; never a crash."""
+
 import dataclasses
 import math
 
 import pytest
 import torch
-
 from propagate_cases import Case, make_inputs
+
 from sspn_ops import dilated_propagate, reference
 from sspn_ops.backends.registry import BACKENDS, select_backend
 
 
 def _good():
     inputs = make_inputs(Case(height=6, width=5), dtype=torch.float32)
-    return dict(x=inputs["x"], affinity=inputs["affinity"], confidence=inputs["confidence"], sparse=inputs["sparse"],
-                sparse_weight=inputs["sparse_weight"])
+    return dict(
+        x=inputs["x"],
+        affinity=inputs["affinity"],
+        confidence=inputs["confidence"],
+        sparse=inputs["sparse"],
+        sparse_weight=inputs["sparse_weight"],
+    )
 
 
 def _call(fn=dilated_propagate, **changes):
@@ -25,21 +31,41 @@ def _call(fn=dilated_propagate, **changes):
 
 BAD = [
     (dict(x=[[1.0]]), TypeError, r"x must be a torch.Tensor, got list"),
-    (dict(x=torch.zeros(2, 1, 6, 5, dtype=torch.int64)), TypeError, r"x must have a floating-point dtype, got torch.int64"),
+    (
+        dict(x=torch.zeros(2, 1, 6, 5, dtype=torch.int64)),
+        TypeError,
+        r"x must have a floating-point dtype, got torch.int64",
+    ),
     (dict(x=torch.zeros(1, 6, 5)), ValueError, r"x must be 4-D \(B,C,H,W\), got shape \(1, 6, 5\)"),
     (dict(affinity=torch.zeros(2, 8, 6)), ValueError, r"affinity must be 4-D \(B,K,H,W\), got shape \(2, 8, 6\)"),
-    (dict(affinity=torch.zeros(2, 7, 6, 5)), ValueError, r"affinity has 7 channels, expected 8 .* or 9 .* kernel_size=3"),
+    (
+        dict(affinity=torch.zeros(2, 7, 6, 5)),
+        ValueError,
+        r"affinity has 7 channels, expected 8 .* or 9 .* kernel_size=3",
+    ),
     (dict(affinity=torch.zeros(2, 8, 6, 4)), ValueError, r"affinity has shape \(2, 8, 6, 4\), expected \(2, 8, 6, 5\)"),
     (dict(affinity=torch.zeros(3, 8, 6, 5)), ValueError, r"affinity has shape \(3, 8, 6, 5\), expected \(2, 8, 6, 5\)"),
-    (dict(affinity=torch.zeros(2, 8, 6, 5, dtype=torch.float64)), TypeError, r"affinity has dtype torch.float64, but x has dtype torch.float32"),
+    (
+        dict(affinity=torch.zeros(2, 8, 6, 5, dtype=torch.float64)),
+        TypeError,
+        r"affinity has dtype torch.float64, but x has dtype torch.float32",
+    ),
     (dict(affinity=torch.zeros(2, 8, 6, 5, device="meta")), ValueError, r"affinity is on meta, but x is on cpu"),
     (dict(affinity="abc"), TypeError, r"affinity must be a torch.Tensor, got str"),
-    (dict(confidence=torch.zeros(2, 2, 6, 5)), ValueError, r"confidence has shape \(2, 2, 6, 5\), expected \(2, 1, 6, 5\)"),
+    (
+        dict(confidence=torch.zeros(2, 2, 6, 5)),
+        ValueError,
+        r"confidence has shape \(2, 2, 6, 5\), expected \(2, 1, 6, 5\)",
+    ),
     (dict(confidence=torch.zeros(2, 1, 6, 5, dtype=torch.float16)), TypeError, r"confidence has dtype torch.float16"),
     (dict(sparse=None), ValueError, r"sparse_weight was given without sparse"),
     (dict(sparse_weight=None), ValueError, r"sparse was given without sparse_weight"),
     (dict(sparse=torch.zeros(2, 3, 6, 5)), ValueError, r"sparse has shape \(2, 3, 6, 5\), expected \(2, 1, 6, 5\)"),
-    (dict(sparse_weight=torch.zeros(2, 1, 5, 5)), ValueError, r"sparse_weight has shape \(2, 1, 5, 5\), expected \(2, 1, 6, 5\)"),
+    (
+        dict(sparse_weight=torch.zeros(2, 1, 5, 5)),
+        ValueError,
+        r"sparse_weight has shape \(2, 1, 5, 5\), expected \(2, 1, 6, 5\)",
+    ),
     (dict(kernel_size=4), ValueError, r"kernel_size must be odd .* got 4"),
     (dict(kernel_size=0), ValueError, r"kernel_size must be >= 1, got 0"),
     (dict(kernel_size=-3), ValueError, r"kernel_size must be >= 1, got -3"),
@@ -59,7 +85,9 @@ BAD = [
 
 
 CALLS = [("public", dilated_propagate, b) for b in BAD] + [
-    ("reference", reference.dilated_propagate, b) for b in BAD if "backend" not in b[0]  # it takes no backend
+    ("reference", reference.dilated_propagate, b)
+    for b in BAD
+    if "backend" not in b[0]  # it takes no backend
 ]
 
 
@@ -77,7 +105,9 @@ def test_complex_dtype_rejected():
 
 
 def test_backend_that_cannot_run_says_why(monkeypatch):
-    monkeypatch.setitem(BACKENDS, "cpu", dataclasses.replace(BACKENDS["cpu"], unavailable_reason="the compiled extension is missing"))
+    monkeypatch.setitem(
+        BACKENDS, "cpu", dataclasses.replace(BACKENDS["cpu"], unavailable_reason="the compiled extension is missing")
+    )
     with pytest.raises(ValueError, match="backend 'cpu' cannot run: the compiled extension is missing"):
         _call(backend="cpu")
     # backend=None falls back to the reference.
@@ -97,8 +127,19 @@ def test_extension_rejects_bad_buffers_without_crashing():
     x = np.zeros((1, 1, 4, 4), np.float32)
     a = np.zeros((1, 8, 4, 4), np.float32)
     out = np.zeros((1, 1, 4, 4), np.float32)
-    args = dict(confidence=None, sparse=None, sparse_weight=None, states=None, kernel_size=3, dilation=1, iterations=1,
-                center="current", padding="zeros", inject="after", num_threads=1)
+    args = dict(
+        confidence=None,
+        sparse=None,
+        sparse_weight=None,
+        states=None,
+        kernel_size=3,
+        dilation=1,
+        iterations=1,
+        center="current",
+        padding="zeros",
+        inject="after",
+        num_threads=1,
+    )
     with pytest.raises(ValueError, match=r"out has shape \(1, 1, 4, 3\), expected \(1, 1, 4, 4\)"):
         _C.forward(x, a, out=np.zeros((1, 1, 4, 3), np.float32), **args)
     with pytest.raises(TypeError, match="affinity has dtype float64, expected float32"):
@@ -118,7 +159,9 @@ def test_nan_propagates_without_crash():
     inputs = make_inputs(case, dtype=torch.float32)
     inputs["x"][0, 0, 4, 4] = math.nan
     out = dilated_propagate(inputs["x"], inputs["affinity"], confidence=inputs["confidence"], **case.options())
-    ref = reference.dilated_propagate(inputs["x"], inputs["affinity"], confidence=inputs["confidence"], **case.options())
+    ref = reference.dilated_propagate(
+        inputs["x"], inputs["affinity"], confidence=inputs["confidence"], **case.options()
+    )
     assert torch.equal(torch.isnan(out), torch.isnan(ref)) and torch.isnan(out).any()
     torch.testing.assert_close(out, ref, equal_nan=True)
 
@@ -127,8 +170,28 @@ def test_pointer_entry_points_refuse_null_buffers_and_bad_configurations():
     from sspn_ops.backends.cpu import _C
 
     x, a, out = torch.zeros(1, 1, 4, 4), torch.zeros(1, 8, 4, 4), torch.zeros(1, 1, 4, 4)
-    args = [False, 1, 1, 4, 4, 8, x.data_ptr(), a.data_ptr(), 0, 0, 0, out.data_ptr(), 0, 3, 1, 2, "current", "zeros",
-            "after", 1]
+    args = [
+        False,
+        1,
+        1,
+        4,
+        4,
+        8,
+        x.data_ptr(),
+        a.data_ptr(),
+        0,
+        0,
+        0,
+        out.data_ptr(),
+        0,
+        3,
+        1,
+        2,
+        "current",
+        "zeros",
+        "after",
+        1,
+    ]
     _C.forward_ptr(*args)
     for i, name in ((6, "x"), (7, "affinity"), (11, "out")):
         bad = list(args)
@@ -154,14 +217,33 @@ def test_numpy_entry_points_compute_what_the_op_computes():
 
     g = torch.Generator().manual_seed(0)
     x, a = torch.rand(2, 1, 6, 5, generator=g), torch.rand(2, 8, 6, 5, generator=g) / 8
-    q, s, w = torch.rand(2, 1, 6, 5, generator=g), torch.rand(2, 1, 6, 5, generator=g), torch.rand(2, 1, 6, 5, generator=g)
+    q, s, w = (
+        torch.rand(2, 1, 6, 5, generator=g),
+        torch.rand(2, 1, 6, 5, generator=g),
+        torch.rand(2, 1, 6, 5, generator=g),
+    )
     out = torch.empty_like(x)
-    _C.forward(x.numpy(), a.numpy(), q.numpy(), s.numpy(), w.numpy(), out.numpy(), None, 3, 2, 3, "current", "zeros",
-               "after", 1)
+    _C.forward(
+        x.numpy(),
+        a.numpy(),
+        q.numpy(),
+        s.numpy(),
+        w.numpy(),
+        out.numpy(),
+        None,
+        3,
+        2,
+        3,
+        "current",
+        "zeros",
+        "after",
+        1,
+    )
     want = dilated_propagate(x, a, dilation=2, iterations=3, confidence=q, sparse=s, sparse_weight=w, backend="cpu")
     assert torch.equal(out, want)
     aff, off = torch.rand(2, 9, 6, 5, generator=g) / 9, torch.randn(2, 18, 6, 5, generator=g)
     out = torch.empty_like(x)
-    _C.deformable_forward(x.numpy(), aff.numpy(), off.numpy(), s.numpy(), w.numpy(), out.numpy(), None, 3, 1, 3,
-                          "before", 1)
+    _C.deformable_forward(
+        x.numpy(), aff.numpy(), off.numpy(), s.numpy(), w.numpy(), out.numpy(), None, 3, 1, 3, "before", 1
+    )
     assert torch.equal(out, deformable_propagate(x, aff, off, iterations=3, sparse=s, sparse_weight=w, backend="cpu"))

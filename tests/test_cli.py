@@ -1,4 +1,5 @@
 """The sspn-ops command: bench on a small shape, backends, and bad arguments."""
+
 import json
 import subprocess
 import sys
@@ -10,7 +11,26 @@ from sspn_ops.cli.main import main
 
 def test_bench_prints_table_and_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--height", "24", "--width", "32", "--repeat", "2", "--warmup", "1", "--no-compile", "--quiet", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "--height",
+                "24",
+                "--width",
+                "32",
+                "--repeat",
+                "2",
+                "--warmup",
+                "1",
+                "--no-compile",
+                "--quiet",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "B=1 32x24 fp32 on" in text and "torch threads" in text
     for word in ("sspn", "cspn", "forward+backward", "cpu", "reference", "vs eager"):
@@ -22,7 +42,27 @@ def test_bench_prints_table_and_json(tmp_path, capsys):
 
 
 def test_bench_with_compile_on_a_tiny_shape(capsys):
-    assert main(["bench", "--height", "16", "--width", "16", "--workloads", "cspn", "--modes", "forward", "--repeat", "1", "--warmup", "1", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "--height",
+                "16",
+                "--width",
+                "16",
+                "--workloads",
+                "cspn",
+                "--modes",
+                "forward",
+                "--repeat",
+                "1",
+                "--warmup",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "compiled" in capsys.readouterr().out
 
 
@@ -31,12 +71,15 @@ def test_python_dash_m_and_backends():
     assert "reference" in result.stdout and "cpu" in result.stdout
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["bench", "--height", "0"], "expected a positive integer, got 0"),
-    (["bench", "--workloads", "nlspn"], "unknown workload"),
-    (["bench", "--impls", "gpu"], "unknown implementation"),
-    (["frobnicate"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["bench", "--height", "0"], "expected a positive integer, got 0"),
+        (["bench", "--workloads", "nlspn"], "unknown workload"),
+        (["bench", "--impls", "gpu"], "unknown implementation"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
 def test_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as info:
         main(argv)
@@ -54,6 +97,7 @@ def test_bench_on_missing_cuda_device_says_so():
 
 
 # --- complete, demo, receptive-field -------------------------------------------------------
+
 
 def _scene_files(tmp_path, n=150):
     cv2 = pytest.importorskip("cv2")
@@ -76,8 +120,22 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
 
     _, depth = _scene_files(tmp_path)
     out = tmp_path / "dense"
-    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
-                 "--out", str(out), "--gt", str(tmp_path / "gt.png")]) == 0
+    assert (
+        main(
+            [
+                "complete",
+                "--rgb",
+                str(tmp_path / "rgb.png"),
+                "--sparse",
+                str(tmp_path / "points.npy"),
+                "--out",
+                str(out),
+                "--gt",
+                str(tmp_path / "gt.png"),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "wrote" in text and "REL" in text and "multigrid" in text
     png = cv2.imread(str(tmp_path / "dense.png"), cv2.IMREAD_UNCHANGED)
@@ -91,22 +149,61 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
     sp = np.zeros_like(depth)
     sp[::9, ::9] = depth[::9, ::9]
     cv2.imwrite(str(tmp_path / "sp.png"), np.rint(sp * 256).astype(np.uint16))
-    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "sp.png"), "--depth-scale", "kitti",
-                 "--out", str(tmp_path / "k.npy"), "--levels", "3", "--iterations", "5,5,5"]) == 0
+    assert (
+        main(
+            [
+                "complete",
+                "--rgb",
+                str(tmp_path / "rgb.png"),
+                "--sparse",
+                str(tmp_path / "sp.png"),
+                "--depth-scale",
+                "kitti",
+                "--out",
+                str(tmp_path / "k.npy"),
+                "--levels",
+                "3",
+                "--iterations",
+                "5,5,5",
+            ]
+        )
+        == 0
+    )
     assert np.abs(np.load(tmp_path / "k.npy") - depth).mean() < 0.3
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--rgb", "{t}/nope.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"], "rgb file not found"),
-    (["--rgb", "{t}/points.npy", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"], "could not be read as an image"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/empty.npy", "--out", "{t}/o.png"], "no valid sample"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/small.npy", "--out", "{t}/o.png"], "they must match"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.jpg"], "--out must end in .png or .npy"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/no/such/o.png"], "--out folder does not exist"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--depth-scale", "feet"], "depth scale must be"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--gt", "{t}/small.npy"], "--gt is 5x4"),
-    (["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--levels", "0"], "levels must be an integer >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--rgb", "{t}/nope.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"], "rgb file not found"),
+        (
+            ["--rgb", "{t}/points.npy", "--sparse", "{t}/points.npy", "--out", "{t}/o.png"],
+            "could not be read as an image",
+        ),
+        (["--rgb", "{t}/rgb.png", "--sparse", "{t}/empty.npy", "--out", "{t}/o.png"], "no valid sample"),
+        (["--rgb", "{t}/rgb.png", "--sparse", "{t}/small.npy", "--out", "{t}/o.png"], "they must match"),
+        (
+            ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.jpg"],
+            "--out must end in .png or .npy",
+        ),
+        (
+            ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/no/such/o.png"],
+            "--out folder does not exist",
+        ),
+        (
+            ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--depth-scale", "feet"],
+            "depth scale must be",
+        ),
+        (
+            ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--gt", "{t}/small.npy"],
+            "--gt is 5x4",
+        ),
+        (
+            ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--levels", "0"],
+            "levels must be an integer >= 1",
+        ),
+    ],
+)
 def test_complete_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
     import numpy as np
 
@@ -122,13 +219,21 @@ def test_demo_default_scene(tmp_path):
     pytest.importorskip("matplotlib")
     pytest.importorskip("cv2")
     # a subprocess: the main-job command as a user runs it, with its default figure path
-    result = subprocess.run([sys.executable, "-m", "sspn_ops", "demo", "--quiet", "--repeat", "1"], cwd=tmp_path,
-                            capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "sspn_ops", "demo", "--quiet", "--repeat", "1"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "built-in synthetic room, 640x480" in result.stdout
     lines = {line.split("  ")[0]: line.split() for line in result.stdout.splitlines()}
     cspn = next(v for k, v in lines.items() if k.startswith("CSPN schedule"))
     mg = next(v for k, v in lines.items() if k.startswith("multigrid"))
-    rel_cspn, rel_mg = float(cspn[5]), float(mg[6])  # "CSPN schedule: 24 it, d=1  REL ..." / "multigrid: 5 levels x 20 it  REL"
+    rel_cspn, rel_mg = (
+        float(cspn[5]),
+        float(mg[6]),
+    )  # "CSPN schedule: 24 it, d=1  REL ..." / "multigrid: 5 levels x 20 it  REL"
     assert rel_mg < 0.1 < rel_cspn
     assert (tmp_path / "sspn_demo.png").stat().st_size > 10_000
     assert "wrote sspn_demo.png" in result.stdout
@@ -138,17 +243,39 @@ def test_demo_on_a_real_frame(real_data, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     frame = real_data / "nyu_rcnn_depth_demo"
     out = tmp_path / "f.png"
-    assert main(["demo", "--rgb", str(frame / "images.png"), "--depth", str(frame / "depth.png"), "--out", str(out),
-                 "--quiet", "--repeat", "1", "--points", "300", "--sampler", "fast"]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--rgb",
+                str(frame / "images.png"),
+                "--depth",
+                str(frame / "depth.png"),
+                "--out",
+                str(out),
+                "--quiet",
+                "--repeat",
+                "1",
+                "--points",
+                "300",
+                "--sampler",
+                "fast",
+            ]
+        )
+        == 0
+    )
     assert "images.png, 560x425" in capsys.readouterr().out and out.exists()
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--rgb", "x.png"], "--rgb and --depth go together"),
-    (["--points", "0"], "--points must be >= 1"),
-    (["--rgb", "{t}/missing.png", "--depth", "{t}/missing.png"], "rgb file not found"),
-    (["--out", "{t}/no/such/demo.png"], "--out folder does not exist"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--rgb", "x.png"], "--rgb and --depth go together"),
+        (["--points", "0"], "--points must be >= 1"),
+        (["--rgb", "{t}/missing.png", "--depth", "{t}/missing.png"], "rgb file not found"),
+        (["--out", "{t}/no/such/demo.png"], "--out folder does not exist"),
+    ],
+)
 def test_demo_bad_input(tmp_path, capsys, argv, message):
     assert main(["demo", "--quiet"] + [a.format(t=tmp_path) for a in argv]) == 2
     err = capsys.readouterr().err
@@ -172,24 +299,41 @@ def test_complete_with_a_checkpoint_uses_the_trained_model(tmp_path, capsys):
     import numpy as np
     import torch
 
-    from sspn_ops.training.checkpoint import save_checkpoint
     from sspn_ops.completion.depth_io import read_rgb, read_sparse
     from sspn_ops.models import build_model
+    from sspn_ops.training.checkpoint import save_checkpoint
 
     _scene_files(tmp_path)
     torch.manual_seed(0)
     model = build_model("sspn", max_depth=10.0).eval()
     save_checkpoint(tmp_path / "m.pt", {"model": model.state_dict(), "config": {"model": "sspn", "max_depth": 10.0}})
-    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
-                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "m.pt"),
-                 "--gt", str(tmp_path / "gt.png")]) == 0
+    assert (
+        main(
+            [
+                "complete",
+                "--rgb",
+                str(tmp_path / "rgb.png"),
+                "--sparse",
+                str(tmp_path / "points.npy"),
+                "--out",
+                str(tmp_path / "d.npy"),
+                "--checkpoint",
+                str(tmp_path / "m.pt"),
+                "--gt",
+                str(tmp_path / "gt.png"),
+            ]
+        )
+        == 0
+    )
     assert "model" in capsys.readouterr().out
     rgb = read_rgb(tmp_path / "rgb.png")
     sparse, mask = read_sparse(tmp_path / "points.npy", rgb.shape[:2])
     with torch.no_grad():
-        want = model(torch.from_numpy(rgb.astype(np.float32).transpose(2, 0, 1) / 255)[None],
-                     torch.from_numpy(sparse.astype(np.float32))[None, None],
-                     torch.from_numpy(mask.astype(np.float32))[None, None])["depth"][0, 0].numpy()
+        want = model(
+            torch.from_numpy(rgb.astype(np.float32).transpose(2, 0, 1) / 255)[None],
+            torch.from_numpy(sparse.astype(np.float32))[None, None],
+            torch.from_numpy(mask.astype(np.float32))[None, None],
+        )["depth"][0, 0].numpy()
     np.testing.assert_allclose(np.load(tmp_path / "d.npy"), want, rtol=1e-5, atol=1e-5)
 
 
@@ -198,21 +342,56 @@ def test_complete_with_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path, cap
 
     _scene_files(tmp_path)
     torch.save({"weights": 1}, tmp_path / "bad.pt")
-    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
-                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    assert (
+        main(
+            [
+                "complete",
+                "--rgb",
+                str(tmp_path / "rgb.png"),
+                "--sparse",
+                str(tmp_path / "points.npy"),
+                "--out",
+                str(tmp_path / "d.npy"),
+                "--checkpoint",
+                str(tmp_path / "bad.pt"),
+            ]
+        )
+        == 2
+    )
     assert "not an sspn-ops training checkpoint" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("write", [
-    lambda p: p.write_text("hello, not a checkpoint\n"),                       # torch.load: UnpicklingError
-    lambda p: p.write_bytes(bytes(range(256)) * 4),                             # torch.load: UnpicklingError
-    lambda p: __import__("torch").save({"model": {}, "config": {"model": "sspn"}}, p),  # config without max_depth
-])
+@pytest.mark.parametrize(
+    "write",
+    [
+        lambda p: p.write_text("hello, not a checkpoint\n"),  # torch.load: UnpicklingError
+        lambda p: p.write_bytes(bytes(range(256)) * 4),  # torch.load: UnpicklingError
+        lambda p: __import__("torch").save({"model": {}, "config": {"model": "sspn"}}, p),  # config without max_depth
+    ],
+)
 def test_complete_with_an_unreadable_checkpoint_is_one_line(tmp_path, capsys, write):
     _scene_files(tmp_path, n=40)
     write(tmp_path / "bad.pt")
-    assert main(["complete", "--rgb", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "points.npy"),
-                 "--out", str(tmp_path / "d.npy"), "--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    assert (
+        main(
+            [
+                "complete",
+                "--rgb",
+                str(tmp_path / "rgb.png"),
+                "--sparse",
+                str(tmp_path / "points.npy"),
+                "--out",
+                str(tmp_path / "d.npy"),
+                "--checkpoint",
+                str(tmp_path / "bad.pt"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
-    assert err.startswith("sspn-ops complete: error: ") and "bad.pt" in err and "not an sspn-ops training checkpoint" in err
+    assert (
+        err.startswith("sspn-ops complete: error: ")
+        and "bad.pt" in err
+        and "not an sspn-ops training checkpoint" in err
+    )
     assert len(err.strip().splitlines()) == 1

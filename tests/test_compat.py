@@ -1,9 +1,10 @@
 """The compat adapters against loops written here from each codebase's published conventions."""
+
 import pytest
 import torch
 import torch.nn.functional as F
-
 from propagate_cases import fast_backends
+
 from sspn_ops.compat import bpnet, cspn, penet
 
 BACKENDS = ["reference"] + fast_backends("cpu")
@@ -31,7 +32,9 @@ def test_penet_cspn_accelerate_step(backend, k, d):
     got, want = module(kernel, inp, inp0), _penet_step_loop(kernel, inp, inp0, k, d)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
     gg = torch.randn_like(got)
-    for a, b in zip(torch.autograd.grad(got, (kernel, inp, inp0), gg), torch.autograd.grad(want, (kernel, inp, inp0), gg)):
+    for a, b in zip(
+        torch.autograd.grad(got, (kernel, inp, inp0), gg), torch.autograd.grad(want, (kernel, inp, inp0), gg)
+    ):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
 
 
@@ -59,8 +62,13 @@ def test_penet_generate_matches_published_normalisation_and_names(k):
     torch.manual_seed(0)
     gen = penet.CSPNGenerateAccelerate(16, k).eval()
     names = set(gen.state_dict())
-    assert {"generate.0.weight", "generate.1.weight", "generate.1.bias", "generate.1.running_mean",
-            "generate.1.running_var"} <= names
+    assert {
+        "generate.0.weight",
+        "generate.1.weight",
+        "generate.1.bias",
+        "generate.1.running_mean",
+        "generate.1.running_var",
+    } <= names
     feature = torch.randn(2, 16, 9, 8)
     out = gen(feature)
     guide = gen.generate(feature)

@@ -1,9 +1,10 @@
 """NLSPNPropagation against a per-sample loop written from NLSPN's published module."""
+
 import pytest
 import torch
+from propagate_cases import bilinear_dcn as _bilinear_dcn
 
 from sspn_ops.compat.nlspn import NLSPNPropagation, completionformer
-from propagate_cases import bilinear_dcn as _bilinear_dcn
 
 
 def _expected(m, feat_init, guidance, confidence, feat_fix):
@@ -44,7 +45,9 @@ def _expected(m, feat_init, guidance, confidence, feat_fix):
             for b in range(B):
                 for r in range(H):
                     for c in range(W):
-                        conf[b, j, r, c] = _bilinear_dcn(confidence[b, 0].double(), r + float(sy[b, r, c]), c + float(sx[b, r, c]))
+                        conf[b, j, r, c] = _bilinear_dcn(
+                            confidence[b, 0].double(), r + float(sy[b, r, c]), c + float(sx[b, r, c])
+                        )
             j += 1
         a = a * conf
     total = a.abs().sum(1, keepdim=True) + 1e-4
@@ -91,10 +94,19 @@ def _data(H=4, W=5):
     return feat, guidance, conf, fix
 
 
-@pytest.mark.parametrize("kw", [
-    dict(), dict(legacy=True), dict(conf_mode="corrected"), dict(affinity="AS"), dict(affinity="ASS"),
-    dict(affinity="TC", preserve_input=False), dict(conf_prop=False),
-], ids=lambda kw: "-".join(f"{k}={v}" for k, v in kw.items()) or "default")
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(legacy=True),
+        dict(conf_mode="corrected"),
+        dict(affinity="AS"),
+        dict(affinity="ASS"),
+        dict(affinity="TC", preserve_input=False),
+        dict(conf_prop=False),
+    ],
+    ids=lambda kw: "-".join(f"{k}={v}" for k, v in kw.items()) or "default",
+)
 def test_matches_published_loop(kw):
     m = _module(**kw)
     feat, guidance, conf, fix = _data()
@@ -117,9 +129,14 @@ def test_completionformer_flavour():
 
 def test_checkpoint_with_nlspn_names_loads_strictly():
     m = NLSPNPropagation(8)
-    state = {"conv_offset_aff.weight": torch.randn(24, 8, 3, 3), "conv_offset_aff.bias": torch.randn(24),
-             "aff_scale_const": torch.tensor([4.0]), "w": torch.ones(1, 1, 3, 3), "b": torch.zeros(1),
-             "w_conf": torch.ones(1, 1, 1, 1)}
+    state = {
+        "conv_offset_aff.weight": torch.randn(24, 8, 3, 3),
+        "conv_offset_aff.bias": torch.randn(24),
+        "aff_scale_const": torch.tensor([4.0]),
+        "w": torch.ones(1, 1, 3, 3),
+        "b": torch.zeros(1),
+        "w_conf": torch.ones(1, 1, 1, 1),
+    }
     m.load_state_dict(state, strict=True)
     torch.testing.assert_close(m.conv_offset_aff.bias, state["conv_offset_aff.bias"])
 

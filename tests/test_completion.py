@@ -1,12 +1,20 @@
 """complete_depth: the issue's targets on the real NYUv2 frames, any image size, backends, bad input."""
+
 import numpy as np
 import pytest
 import torch
 
-from sspn_ops.completion.core import CSPN_SCHEDULE, complete_depth, complete_depth_detailed, lab_affinity, level_sizes, rgb_to_lab
+from sspn_ops.completion.core import (
+    CSPN_SCHEDULE,
+    complete_depth,
+    complete_depth_detailed,
+    lab_affinity,
+    level_sizes,
+    rgb_to_lab,
+)
 from sspn_ops.completion.demo_scene import room_scene
-from sspn_ops.metrics import depth_metrics
 from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
+from sspn_ops.metrics import depth_metrics
 
 cv2 = pytest.importorskip("cv2")
 
@@ -24,7 +32,13 @@ def _nyu_frames(real):
     o3d = real / "open3d_testdata_rgbd"
     if (o3d / "NYU_depth.pgm").exists():  # little-endian Kinect disparity (its SOURCE.txt)
         raw = cv2.imread(str(o3d / "NYU_depth.pgm"), cv2.IMREAD_UNCHANGED).byteswap().astype(np.float64)
-        frames.append(("open3d_NYU", read_rgb(o3d / "NYU_color.ppm"), np.where(raw < 2047, 351.3 / (1092.5 - raw), 0).astype(np.float32)))
+        frames.append(
+            (
+                "open3d_NYU",
+                read_rgb(o3d / "NYU_color.ppm"),
+                np.where(raw < 2047, 351.3 / (1092.5 - raw), 0).astype(np.float32),
+            )
+        )
     if not frames:
         pytest.skip("no NYUv2 frames")
     return frames
@@ -87,18 +101,21 @@ def test_level_sizes_and_affinity():
     assert w[0, 4, 0, 1] < 1e-6 and float(w[0, 3, 0, 1]) == pytest.approx(0.2)
 
 
-@pytest.mark.parametrize("kwargs,message", [
-    (dict(sparse=np.zeros((75, 101))), "no valid sample"),
-    (dict(sparse=np.ones((70, 101))), r"sparse has size \(70, 101\).*rgb has \(75, 101\)"),
-    (dict(mask=np.ones((3, 3))), "mask has shape"),
-    (dict(levels=0), "levels must be an integer >= 1, got 0"),
-    (dict(iterations=[3, 3]), "iterations must be one int or 5 ints"),
-    (dict(dilations=0), "dilations must be integers >= 1"),
-    (dict(sigma=0.0), "sigma must be > 0"),
-    (dict(sparse_confidence=2.0), r"sparse_confidence must be in \(0, 1\]"),
-    (dict(rgb=np.zeros((75, 101, 3), np.int32)), "uint8"),
-    (dict(rgb="image.png"), "numpy array or torch tensor"),
-])
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        (dict(sparse=np.zeros((75, 101))), "no valid sample"),
+        (dict(sparse=np.ones((70, 101))), r"sparse has size \(70, 101\).*rgb has \(75, 101\)"),
+        (dict(mask=np.ones((3, 3))), "mask has shape"),
+        (dict(levels=0), "levels must be an integer >= 1, got 0"),
+        (dict(iterations=[3, 3]), "iterations must be one int or 5 ints"),
+        (dict(dilations=0), "dilations must be integers >= 1"),
+        (dict(sigma=0.0), "sigma must be > 0"),
+        (dict(sparse_confidence=2.0), r"sparse_confidence must be in \(0, 1\]"),
+        (dict(rgb=np.zeros((75, 101, 3), np.int32)), "uint8"),
+        (dict(rgb="image.png"), "numpy array or torch tensor"),
+    ],
+)
 def test_bad_input(small_scene, kwargs, message):
     rgb, _, sparse, mask = small_scene
     args = dict(rgb=rgb, sparse=sparse, mask=mask)

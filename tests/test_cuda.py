@@ -1,9 +1,10 @@
 """CUDA: every GPU backend against the reference on the GPU, opcheck, compile, CUDA graphs,
 streams, half precision. Skipped without a CUDA device (CI); run on the GPU machine."""
+
 import pytest
 import torch
-
 from propagate_cases import FUSED_CASES, OPTION_CASES, Case, call, fast_backends, make_inputs, tensors
+
 from sspn_ops import dilated_propagate, reference
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
@@ -18,7 +19,9 @@ def test_matches_reference_on_cuda(backend, case):
     out = call(dilated_propagate, inputs, case, backend=backend)
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
     g = torch.randn_like(out)
-    for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
+    for a, b in zip(
+        torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)
+    ):
         torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
 
 
@@ -34,8 +37,23 @@ def test_opcheck_on_cuda(backend):
     inputs = make_inputs(case, dtype=torch.float32, device="cuda", requires_grad=True)
     o = case.options()
     op = getattr(torch.ops.sspn_ops, f"dilated_propagate_{backend}").default
-    torch.library.opcheck(op, (inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"],
-                               o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], True))
+    torch.library.opcheck(
+        op,
+        (
+            inputs["x"],
+            inputs["affinity"],
+            inputs["confidence"],
+            inputs["sparse"],
+            inputs["sparse_weight"],
+            o["kernel_size"],
+            o["dilation"],
+            o["iterations"],
+            o["center"],
+            o["padding"],
+            o["inject"],
+            True,
+        ),
+    )
 
 
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
@@ -45,7 +63,9 @@ def test_compile_fullgraph_on_cuda(backend):
 
     def f(*ts):
         x, a, q, s, w = ts
-        return (dilated_propagate(x, a, confidence=q, sparse=s, sparse_weight=w, backend=backend, **case.options()) ** 2).sum()
+        return (
+            dilated_propagate(x, a, confidence=q, sparse=s, sparse_weight=w, backend=backend, **case.options()) ** 2
+        ).sum()
 
     args = tuple(tensors(inputs))
     got = torch.autograd.grad(torch.compile(f, fullgraph=True)(*args), args)
@@ -110,7 +130,9 @@ def test_warp_matches_reference_on_a_large_and_an_odd_image(shape):
     out = call(dilated_propagate, inputs, case, backend="warp")
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
     g = torch.randn_like(out)
-    for a, b in zip(torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)):
+    for a, b in zip(
+        torch.autograd.grad(out, tensors(inputs), g), torch.autograd.grad(ref, tensors(inputs), g, allow_unused=True)
+    ):
         torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
 
 
@@ -158,7 +180,9 @@ def test_deformable_warp_matches_reference_and_is_deterministic_on_cuda(k, d, in
         torch.testing.assert_close(got, want, rtol=0, atol=1e-9)
     if deterministic:  # the default backward's float atomics may sum in any order
         for a, b in zip(runs[0], runs[1]):
-            assert torch.equal(a, b), "under use_deterministic_algorithms the warp deformable backward must be deterministic"
+            assert torch.equal(a, b), (
+                "under use_deterministic_algorithms the warp deformable backward must be deterministic"
+            )
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
@@ -187,8 +211,9 @@ def test_deformable_step_equals_torchvision_deform_conv2d(k, d):
     x, aff, off, _, _ = _deformable_inputs(k=k, dtype=torch.float32)
     ts = [t.requires_grad_() for t in (x, aff, off)]
     C = x.shape[1]
-    want = torchvision.ops.deform_conv2d(x, off, torch.ones(C, 1, k, k, device="cuda"), padding=d * (k // 2),
-                                         dilation=d, mask=aff)
+    want = torchvision.ops.deform_conv2d(
+        x, off, torch.ones(C, 1, k, k, device="cuda"), padding=d * (k // 2), dilation=d, mask=aff
+    )
     got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=1, backend="warp")
     torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
     g = torch.randn_like(want)
@@ -199,11 +224,11 @@ def test_deformable_step_equals_torchvision_deform_conv2d(k, d):
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 def test_deformable_warp_opcheck_and_graph_capture_on_cuda():
     from sspn_ops import deformable_propagate
-    from sspn_ops.backends.warp import deformable as deformable_warp
 
     x, aff, off, sparse, sw = _deformable_inputs(B=1, C=1, H=9, W=8, dtype=torch.float32)
-    torch.library.opcheck(torch.ops.sspn_ops.deformable_propagate_warp.default,
-                          (x, aff, off, sparse, sw, 3, 1, 2, "before", True))
+    torch.library.opcheck(
+        torch.ops.sspn_ops.deformable_propagate_warp.default, (x, aff, off, sparse, sw, 3, 1, 2, "before", True)
+    )
     out = torch.empty_like(x)
     s = torch.cuda.Stream()
     s.wait_stream(torch.cuda.current_stream())
@@ -221,8 +246,11 @@ def test_deformable_warp_opcheck_and_graph_capture_on_cuda():
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
-@pytest.mark.parametrize("case", [Case(), Case(iterations=5, centre_given=True, center="initial", inject="before"),
-                                  FUSED_CASES[1]], ids=lambda c: c.id)
+@pytest.mark.parametrize(
+    "case",
+    [Case(), Case(iterations=5, centre_given=True, center="initial", inject="before"), FUSED_CASES[1]],
+    ids=lambda c: c.id,
+)
 def test_eager_path_and_custom_op_bit_identical_on_cuda(monkeypatch, case):
     from sspn_ops.backends import custom_op
 
@@ -295,10 +323,15 @@ def test_eager_calls_on_a_side_stream_and_in_the_callers_graph_capture():
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
-@pytest.mark.parametrize("case", [Case(batch=1, height=40, width=30, iterations=8),
-                                  Case(iterations=5, centre_given=True, center="initial", inject="before"),
-                                  Case(iterations=3, confidence=False, sparse=False, padding="replicate")],
-                         ids=lambda c: c.id)
+@pytest.mark.parametrize(
+    "case",
+    [
+        Case(batch=1, height=40, width=30, iterations=8),
+        Case(iterations=5, centre_given=True, center="initial", inject="before"),
+        Case(iterations=3, confidence=False, sparse=False, padding="replicate"),
+    ],
+    ids=lambda c: c.id,
+)
 def test_call_graphs_replay_what_the_launches_do(monkeypatch, case):
     """Each call's launches, replayed from a cached CUDA graph (same buffers) or captured anew
     (new buffers, old ones still alive), give the direct launches' results bit for bit."""
@@ -317,11 +350,13 @@ def test_call_graphs_replay_what_the_launches_do(monkeypatch, case):
     warp_launch.clear_graphs()
     kept = []
     for i in range(4):  # first call direct, then captures, then replays
-        ins = inputs if i % 2 == 0 else {k: None if v is None else v.detach().clone().requires_grad_() for k, v in inputs.items()}
+        ins = (
+            inputs
+            if i % 2 == 0
+            else {k: None if v is None else v.detach().clone().requires_grad_() for k, v in inputs.items()}
+        )
         kept.append(ins)
         for a, b in zip(forward_backward(ins), want):
             assert torch.equal(a, b)
     graphs = warp_launch._LOCAL.graphs.by_shape
     assert sum(len(v) for v in graphs.values()) >= 1
-
-

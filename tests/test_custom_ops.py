@@ -1,8 +1,9 @@
 """torch.library integration: opcheck, fake kernels, torch.compile without graph breaks."""
+
 import pytest
 import torch
-
 from propagate_cases import Case, call, fast_backends, make_inputs, tensors
+
 from sspn_ops import dilated_propagate, reference
 from sspn_ops.backends import custom_op
 from sspn_ops.backends.registry import BACKENDS as BACKENDS_BY_NAME
@@ -17,8 +18,20 @@ OPCHECK_CASES = [
 
 def _op_args(case, inputs, save_states):
     o = case.options()
-    return (inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"],
-            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], save_states)
+    return (
+        inputs["x"],
+        inputs["affinity"],
+        inputs["confidence"],
+        inputs["sparse"],
+        inputs["sparse_weight"],
+        o["kernel_size"],
+        o["dilation"],
+        o["iterations"],
+        o["center"],
+        o["padding"],
+        o["inject"],
+        save_states,
+    )
 
 
 BACKENDS = fast_backends("cpu")
@@ -45,8 +58,22 @@ def test_opcheck_backward_op(backend, case, sparse_grads):
     _, states = _op(backend)(*_op_args(case, inputs, True))
     grad = torch.randn_like(inputs["x"])
     o = case.options()
-    args = (grad, inputs["x"], inputs["affinity"], inputs["confidence"], inputs["sparse"], inputs["sparse_weight"], states,
-            o["kernel_size"], o["dilation"], o["iterations"], o["center"], o["padding"], o["inject"], sparse_grads)
+    args = (
+        grad,
+        inputs["x"],
+        inputs["affinity"],
+        inputs["confidence"],
+        inputs["sparse"],
+        inputs["sparse_weight"],
+        states,
+        o["kernel_size"],
+        o["dilation"],
+        o["iterations"],
+        o["center"],
+        o["padding"],
+        o["inject"],
+        sparse_grads,
+    )
     torch.library.opcheck(_op(backend, "_backward").default, args, test_utils=("test_schema", "test_faketensor"))
 
 
@@ -116,8 +143,9 @@ def _record_sparse_grads(monkeypatch, backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("iterations", [1, 3])
-@pytest.mark.parametrize("needs", [(False, False), (True, False), (False, True), (True, True)],
-                         ids=["neither", "sparse", "weight", "both"])
+@pytest.mark.parametrize(
+    "needs", [(False, False), (True, False), (False, True), (True, True)], ids=["neither", "sparse", "weight", "both"]
+)
 @pytest.mark.parametrize("traced", [False, True], ids=["eager", "custom-op"])
 def test_backward_asks_for_sparse_gradients_only_when_needed(monkeypatch, backend, iterations, needs, traced):
     case = Case(batch=2, channels=2, height=9, width=8, iterations=iterations, sparse=True)

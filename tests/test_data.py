@@ -1,4 +1,5 @@
 """Data loaders on small files written here: NYUv2 h5, KITTI folders (both layouts), a generic folder."""
+
 import numpy as np
 import pytest
 import torch
@@ -62,7 +63,7 @@ def test_resize_after_crop(nyu_files):
 def test_random_sampling_new_each_epoch_in_training_fixed_in_eval(nyu_files):
     train = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("random", 30), augment=Augmentation(flip=0.0))
     a = train[0]["mask"]
-    assert torch.equal(a, train[0]["mask"])      # same epoch, same points
+    assert torch.equal(a, train[0]["mask"])  # same epoch, same points
     train.set_epoch(1)
     assert not torch.equal(a, train[0]["mask"])
     ev = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("random", 30))
@@ -86,8 +87,12 @@ def test_keypoints_are_cached_in_memory_and_on_disk(nyu_files, tmp_path):
 
 def test_flip_moves_samples_with_the_frame(nyu_files):
     plain = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("keypoint", 40))
-    flipped = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("keypoint", 40),
-                      augment=Augmentation(flip=1.0, brightness=0, contrast=0, saturation=0))
+    flipped = NYUv2H5(
+        nyu_files,
+        crop=(40, 48),
+        sampler=SparseSampler("keypoint", 40),
+        augment=Augmentation(flip=1.0, brightness=0, contrast=0, saturation=0),
+    )
     a, b = plain[2], flipped[2]
     for k in ("gt", "sparse", "mask", "rgb"):
         assert torch.allclose(b[k], a[k].flip(-1)), k
@@ -95,7 +100,9 @@ def test_flip_moves_samples_with_the_frame(nyu_files):
 
 def test_color_jitter_changes_only_the_image(nyu_files):
     plain = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("keypoint", 40))
-    jit = NYUv2H5(nyu_files, crop=(40, 48), sampler=SparseSampler("keypoint", 40), augment=Augmentation(flip=0.0), seed=3)
+    jit = NYUv2H5(
+        nyu_files, crop=(40, 48), sampler=SparseSampler("keypoint", 40), augment=Augmentation(flip=0.0), seed=3
+    )
     a, b = plain[0], jit[0]
     assert not torch.allclose(a["rgb"], b["rgb"])
     assert 0 <= b["rgb"].min() and b["rgb"].max() <= 1
@@ -142,7 +149,10 @@ def test_kitti_training_tree(tmp_path):
     drive = "2011_09_26_drive_0001_sync"
     gt = ramp_depth(H, W)
     _png16(tmp_path / "data_depth_annotated/train" / drive / "proj_depth/groundtruth/image_02/0000000005.png", gt)
-    _png16(tmp_path / "data_depth_velodyne/train" / drive / "proj_depth/velodyne_raw/image_02/0000000005.png", gt * (gt > 1.3))
+    _png16(
+        tmp_path / "data_depth_velodyne/train" / drive / "proj_depth/velodyne_raw/image_02/0000000005.png",
+        gt * (gt > 1.3),
+    )
     _rgb(tmp_path / "raw/2011_09_26" / drive / "image_02/data/0000000005.png", textured(H, W))
     ds = build_dataset("kitti", tmp_path, crop=(24, 80))
     assert len(ds) == 1 and ds[0]["rgb"].shape == (3, 24, 80)

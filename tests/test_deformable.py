@@ -1,9 +1,11 @@
 """deformable_propagate: every backend against a per-sample loop with DCN's rule, and against the reference."""
+
 import pytest
 import torch
-
 from propagate_cases import bilinear_dcn as _bilinear_dcn
+
 from sspn_ops import deformable_propagate, dilated_propagate, reference
+from sspn_ops.backends.warp import dilated as warp_backend
 
 
 def _loop(x, aff, off, k, d, steps, sparse=None, sw=None, inject="before"):
@@ -39,8 +41,6 @@ def _inputs(k, B=2, C=1, H=5, W=6, seed=0, scale=1.5):
     return x, aff, off, sparse, sw
 
 
-from sspn_ops.backends.warp import dilated as warp_backend
-
 BACKENDS = ["reference", "cpu"] + (["warp"] if warp_backend.IMPORT_ERROR is None else [])
 FAST = [b for b in BACKENDS if b != "reference"]
 
@@ -49,8 +49,18 @@ FAST = [b for b in BACKENDS if b != "reference"]
 @pytest.mark.parametrize("k,d,inject", [(3, 1, "before"), (3, 2, "after"), (5, 1, "before")])
 def test_matches_the_per_sample_loop(backend, k, d, inject):
     x, aff, off, sparse, sw = _inputs(k)
-    got = deformable_propagate(x, aff, off, kernel_size=k, dilation=d, iterations=2, sparse=sparse, sparse_weight=sw,
-                               inject=inject, backend=backend)
+    got = deformable_propagate(
+        x,
+        aff,
+        off,
+        kernel_size=k,
+        dilation=d,
+        iterations=2,
+        sparse=sparse,
+        sparse_weight=sw,
+        inject=inject,
+        backend=backend,
+    )
     torch.testing.assert_close(got, _loop(x, aff, off, k, d, 2, sparse, sw, inject), rtol=0, atol=1e-12)
 
 
@@ -79,17 +89,31 @@ def test_gradients_to_x_affinity_and_offset(backend, inject, deterministic):
     off = off + 0.25
     ts = [t.requires_grad_() for t in (x, aff, off, sparse)]
     assert torch.autograd.gradcheck(
-        lambda x_, a_, o_, s_: deformable_propagate(x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw,
-                                                    inject=inject, backend=backend), ts)
+        lambda x_, a_, o_, s_: deformable_propagate(
+            x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw, inject=inject, backend=backend
+        ),
+        ts,
+    )
 
 
-@pytest.mark.parametrize("kwargs,exc,match", [
-    (dict(offset=torch.zeros(1, 17, 4, 4)), ValueError, r"offset has shape \(1, 17, 4, 4\), expected \(1, 18, 4, 4\)"),
-    (dict(affinity=torch.zeros(1, 8, 4, 4)), ValueError, r"affinity has shape \(1, 8, 4, 4\), expected \(1, 9, 4, 4\)"),
-    (dict(inject="never"), ValueError, r"inject must be one of \('after', 'before'\), got 'never'"),
-    (dict(backend="tpu"), ValueError, r"backend must be one of .* got 'tpu'"),
-    (dict(kernel_size=4), ValueError, r"kernel_size must be odd"),
-])
+@pytest.mark.parametrize(
+    "kwargs,exc,match",
+    [
+        (
+            dict(offset=torch.zeros(1, 17, 4, 4)),
+            ValueError,
+            r"offset has shape \(1, 17, 4, 4\), expected \(1, 18, 4, 4\)",
+        ),
+        (
+            dict(affinity=torch.zeros(1, 8, 4, 4)),
+            ValueError,
+            r"affinity has shape \(1, 8, 4, 4\), expected \(1, 9, 4, 4\)",
+        ),
+        (dict(inject="never"), ValueError, r"inject must be one of \('after', 'before'\), got 'never'"),
+        (dict(backend="tpu"), ValueError, r"backend must be one of .* got 'tpu'"),
+        (dict(kernel_size=4), ValueError, r"kernel_size must be odd"),
+    ],
+)
 def test_bad_input(kwargs, exc, match):
     args = dict(x=torch.zeros(1, 1, 4, 4), affinity=torch.zeros(1, 9, 4, 4), offset=torch.zeros(1, 18, 4, 4))
     args.update(kwargs)
@@ -99,8 +123,19 @@ def test_bad_input(kwargs, exc, match):
 
 
 @pytest.mark.parametrize("backend", FAST)
-@pytest.mark.parametrize("case", [dict(iterations=0), dict(iterations=1), dict(B=0), dict(H=1, W=1), dict(sparse=False),
-                                  dict(C=3, iterations=3), dict(inject="after", iterations=3)], ids=str)
+@pytest.mark.parametrize(
+    "case",
+    [
+        dict(iterations=0),
+        dict(iterations=1),
+        dict(B=0),
+        dict(H=1, W=1),
+        dict(sparse=False),
+        dict(C=3, iterations=3),
+        dict(inject="after", iterations=3),
+    ],
+    ids=str,
+)
 def test_backend_equals_reference_forward_and_gradients(backend, case, deterministic):
     c = dict(case)
     use_sparse = c.pop("sparse", True)
@@ -108,14 +143,20 @@ def test_backend_equals_reference_forward_and_gradients(backend, case, determini
     inject = c.pop("inject", "before")
     x, aff, off, sparse, sw = _inputs(3, **{k: v for k, v in c.items()})
     ts = [t.requires_grad_() for t in (x, aff, off, sparse, sw)]
-    kw = dict(iterations=iterations, sparse=sparse if use_sparse else None, sparse_weight=sw if use_sparse else None,
-              inject=inject)
+    kw = dict(
+        iterations=iterations,
+        sparse=sparse if use_sparse else None,
+        sparse_weight=sw if use_sparse else None,
+        inject=inject,
+    )
     ref = deformable_propagate(x, aff, off, backend="reference", **kw)
     got = deformable_propagate(x, aff, off, backend=backend, **kw)
     torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
     if ref.numel():
         g = torch.randn_like(ref)
-        for a, b in zip(torch.autograd.grad(got, ts, g, allow_unused=True), torch.autograd.grad(ref, ts, g, allow_unused=True)):
+        for a, b in zip(
+            torch.autograd.grad(got, ts, g, allow_unused=True), torch.autograd.grad(ref, ts, g, allow_unused=True)
+        ):
             if b is None:
                 assert a is None or a.abs().max() == 0
             else:

@@ -1,8 +1,16 @@
 """Reading images, depth (16-bit PNG with a scale, NPY metres) and sparse points; clear errors."""
+
 import numpy as np
 import pytest
 
-from sspn_ops.completion.depth_io import parse_depth_scale, points_to_sparse, read_depth, read_rgb, read_sparse, write_depth_png
+from sspn_ops.completion.depth_io import (
+    parse_depth_scale,
+    points_to_sparse,
+    read_depth,
+    read_rgb,
+    read_sparse,
+    write_depth_png,
+)
 
 cv2 = pytest.importorskip("cv2")
 
@@ -48,23 +56,74 @@ def test_sparse_as_image_and_as_points(tmp_path):
         assert mask.sum() == 2 and sparse[1, 2] == 3.0 and sparse[3, 4] == 1.5
 
 
-@pytest.mark.parametrize("make,call,error,message", [
-    (None, lambda p: read_rgb(p / "missing.png"), FileNotFoundError, "rgb file not found"),
-    (lambda p: (p / "bad.png").write_text("not an image"), lambda p: read_rgb(p / "bad.png"), ValueError, "could not be read as an image"),
-    (lambda p: (p / "bad.png").write_text("x"), lambda p: read_depth(p / "bad.png"), ValueError, "could not be read"),
-    (lambda p: (p / "bad.npy").write_text("x"), lambda p: read_depth(p / "bad.npy"), ValueError, "not a readable .npy"),
-    (lambda p: np.save(p / "d3.npy", np.zeros((2, 3, 4))), lambda p: read_depth(p / "d3.npy"), ValueError, r"expected \(H,W\)"),
-    (lambda p: np.save(p / "s.npy", np.zeros((3, 4))), lambda p: read_sparse(p / "s.npy", (3, 4)), ValueError, "no valid sample"),
-    (lambda p: np.save(p / "s.npy", np.ones((3, 4))), lambda p: read_sparse(p / "s.npy", (5, 4)), ValueError, "is 4x3 .* image is 4x5"),
-    (lambda p: np.save(p / "q.npy", np.array([[9.0, 0, 1]])), lambda p: read_sparse(p / "q.npy", (4, 5)), ValueError, "outside the 5x4 image"),
-    (lambda p: (p / "q.txt").write_text("1 2\n3 4\n"), lambda p: read_sparse(p / "q.txt", (4, 5)), ValueError, r"shape \(N,3\)"),
-    (lambda p: cv2.imwrite(str(p / "c.png"), np.full((4, 5, 3), 200, np.uint8)), lambda p: read_depth(p / "c.png"),
-     ValueError, "has 3 channels, expected a single-channel depth image"),
-    (lambda p: cv2.imwrite(str(p / "c16.png"), np.full((4, 5, 3), 2000, np.uint16)), lambda p: read_sparse(p / "c16.png", (4, 5)),
-     ValueError, "has 3 channels"),
-    (None, lambda p: parse_depth_scale("feet"), ValueError, "depth scale must be"),
-    (None, lambda p: parse_depth_scale(-1), ValueError, "depth scale must be"),
-])
+@pytest.mark.parametrize(
+    "make,call,error,message",
+    [
+        (None, lambda p: read_rgb(p / "missing.png"), FileNotFoundError, "rgb file not found"),
+        (
+            lambda p: (p / "bad.png").write_text("not an image"),
+            lambda p: read_rgb(p / "bad.png"),
+            ValueError,
+            "could not be read as an image",
+        ),
+        (
+            lambda p: (p / "bad.png").write_text("x"),
+            lambda p: read_depth(p / "bad.png"),
+            ValueError,
+            "could not be read",
+        ),
+        (
+            lambda p: (p / "bad.npy").write_text("x"),
+            lambda p: read_depth(p / "bad.npy"),
+            ValueError,
+            "not a readable .npy",
+        ),
+        (
+            lambda p: np.save(p / "d3.npy", np.zeros((2, 3, 4))),
+            lambda p: read_depth(p / "d3.npy"),
+            ValueError,
+            r"expected \(H,W\)",
+        ),
+        (
+            lambda p: np.save(p / "s.npy", np.zeros((3, 4))),
+            lambda p: read_sparse(p / "s.npy", (3, 4)),
+            ValueError,
+            "no valid sample",
+        ),
+        (
+            lambda p: np.save(p / "s.npy", np.ones((3, 4))),
+            lambda p: read_sparse(p / "s.npy", (5, 4)),
+            ValueError,
+            "is 4x3 .* image is 4x5",
+        ),
+        (
+            lambda p: np.save(p / "q.npy", np.array([[9.0, 0, 1]])),
+            lambda p: read_sparse(p / "q.npy", (4, 5)),
+            ValueError,
+            "outside the 5x4 image",
+        ),
+        (
+            lambda p: (p / "q.txt").write_text("1 2\n3 4\n"),
+            lambda p: read_sparse(p / "q.txt", (4, 5)),
+            ValueError,
+            r"shape \(N,3\)",
+        ),
+        (
+            lambda p: cv2.imwrite(str(p / "c.png"), np.full((4, 5, 3), 200, np.uint8)),
+            lambda p: read_depth(p / "c.png"),
+            ValueError,
+            "has 3 channels, expected a single-channel depth image",
+        ),
+        (
+            lambda p: cv2.imwrite(str(p / "c16.png"), np.full((4, 5, 3), 2000, np.uint16)),
+            lambda p: read_sparse(p / "c16.png", (4, 5)),
+            ValueError,
+            "has 3 channels",
+        ),
+        (None, lambda p: parse_depth_scale("feet"), ValueError, "depth scale must be"),
+        (None, lambda p: parse_depth_scale(-1), ValueError, "depth scale must be"),
+    ],
+)
 def test_errors(tmp_path, make, call, error, message):
     if make:
         make(tmp_path)

@@ -1,8 +1,9 @@
 """Results are bit-identical run to run and for any thread count (no atomics, fixed order)."""
+
 import pytest
 import torch
-
 from propagate_cases import FUSED_CASES, call, fast_backends, make_inputs, tensors
+
 from sspn_ops import dilated_propagate
 
 

@@ -1,14 +1,33 @@
 """Every cross-reference in the code and the docs names a file, and a section, that exists."""
+
 import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = [p for pattern in ("sspn_ops/**/*.py", "csrc/**/*", "python/*.cpp", "tests/**/*.py", "tests/cpp/*.cpp",
-                             "benchmarks/*.py", "benchmarks/*.sh", "scripts/*.sh", "docs/*.md", "README.md",
-                             "benchmarks/NOTES.md", "setup.py", "pyproject.toml")
-           for p in ROOT.glob(pattern) if p.is_file() and p.name != Path(__file__).name]
+SOURCES = [
+    p
+    for pattern in (
+        "sspn_ops/**/*.py",
+        "csrc/**/*",
+        "python/*.cpp",
+        "tests/**/*.py",
+        "tests/cpp/*.cpp",
+        "benchmarks/*.py",
+        "benchmarks/*.sh",
+        "scripts/*.sh",
+        "docs/*.md",
+        "README.md",
+        "benchmarks/NOTES.md",
+        "setup.py",
+        "pyproject.toml",
+    )
+    for p in ROOT.glob(pattern)
+    if p.is_file() and p.name != Path(__file__).name
+]
 DOC = re.compile(r"\b(README|docs/[\w-]+\.md|benchmarks/NOTES\.md)(?:\.md)?(?:,\s*\"([^\"]+)\")?")
-PATH = re.compile(r"(?<![\w/.])((?:docs|benchmarks|sspn_ops|csrc|tests|scripts|python)/[\w.\-/]*\w\.(?:md|txt|json|png|py|sh|cpp|h))\b")
+PATH = re.compile(
+    r"(?<![\w/.])((?:docs|benchmarks|sspn_ops|csrc|tests|scripts|python)/[\w.\-/]*\w\.(?:md|txt|json|png|py|sh|cpp|h))\b"
+)
 
 
 def _headings(path: Path) -> set[str]:
@@ -30,7 +49,7 @@ def test_every_cited_file_and_section_exists():
             if not target.is_file():
                 missing.append(f"{src.relative_to(ROOT)}: {name}")
             elif section and section not in _headings(target):
-                missing.append(f"{src.relative_to(ROOT)}: {name}, \"{section}\"")
+                missing.append(f'{src.relative_to(ROOT)}: {name}, "{section}"')
         for path in PATH.findall(text):
             if not (ROOT / path).exists():
                 missing.append(f"{src.relative_to(ROOT)}: {path}")

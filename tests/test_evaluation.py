@@ -1,4 +1,5 @@
 """evaluate(): the mean over images of the per-image metrics."""
+
 import math
 
 import pytest
@@ -14,7 +15,12 @@ class _Constant(torch.nn.Module):
 
 def _batch(gt_value):
     gt = torch.full((1, 1, 4, 5), gt_value)
-    return {"rgb": torch.zeros(1, 3, 4, 5), "sparse": torch.zeros(1, 1, 4, 5), "mask": torch.zeros(1, 1, 4, 5), "gt": gt}
+    return {
+        "rgb": torch.zeros(1, 3, 4, 5),
+        "sparse": torch.zeros(1, 1, 4, 5),
+        "mask": torch.zeros(1, 1, 4, 5),
+        "gt": gt,
+    }
 
 
 def test_image_without_valid_ground_truth_is_left_out():

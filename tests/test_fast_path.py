@@ -1,13 +1,14 @@
 """The eager fast path (a plain autograd.Function, no torch.library dispatch) and the registered
 custom ops run the same kernels: bit-identical outputs and gradients on every backend; the
 custom ops are taken whenever something traces; an eager call never imports torch._dynamo."""
+
 import subprocess
 import sys
 
 import pytest
 import torch
-
 from propagate_cases import EDGE_CASES, FUSED_CASES, Case, call, fast_backends, make_inputs, tensors
+
 from sspn_ops import deformable_propagate, dilated_propagate
 from sspn_ops.backends import custom_op
 from sspn_ops.backends.registry import BACKENDS
@@ -62,8 +63,9 @@ def _assert_identical(a, b):
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 def test_dilated_paths_are_bit_identical(monkeypatch, backend, case, dtype):
     inputs = make_inputs(case, dtype=dtype, requires_grad=True)
-    eager, traced = _both_paths(monkeypatch, lambda: _outputs_and_grads(
-        lambda: call(dilated_propagate, inputs, case, backend=backend), inputs))
+    eager, traced = _both_paths(
+        monkeypatch, lambda: _outputs_and_grads(lambda: call(dilated_propagate, inputs, case, backend=backend), inputs)
+    )
     _assert_identical(eager, traced)
 
 
@@ -81,8 +83,12 @@ def test_deformable_paths_are_bit_identical(monkeypatch, backend, inject, sparse
         s = torch.randn(2, 1, 7, 6, generator=g, dtype=dtype).requires_grad_() if sparse else None
         sw = (torch.rand(2, 1, 7, 6, generator=g, dtype=dtype) < 0.3).to(dtype).requires_grad_() if sparse else None
         inputs = {"x": x, "affinity": aff, "offset": off, "sparse": s, "sparse_weight": sw}
-        run = lambda: deformable_propagate(x, aff, off, iterations=3, sparse=s, sparse_weight=sw, inject=inject,  # noqa: E731
-                                           backend=backend)
+
+        def run():
+            return deformable_propagate(
+                x, aff, off, iterations=3, sparse=s, sparse_weight=sw, inject=inject, backend=backend
+            )
+
         eager, traced = _both_paths(monkeypatch, lambda: _outputs_and_grads(run, inputs))
     finally:
         torch.use_deterministic_algorithms(False)
@@ -137,11 +143,13 @@ def test_make_fx_traces_the_custom_op(backend):
 
 
 def test_an_eager_call_never_imports_dynamo():
-    code = ("import sys, torch, sspn_ops\n"
-            "x = torch.rand(1, 1, 8, 8, requires_grad=True); a = torch.rand(1, 8, 8, 8) / 8\n"
-            "sspn_ops.dilated_propagate(x, a, iterations=2).sum().backward()\n"
-            "sspn_ops.deformable_propagate(x, torch.rand(1, 9, 8, 8), torch.randn(1, 18, 8, 8)).sum().backward()\n"
-            "print('torch._dynamo' in sys.modules)\n")
+    code = (
+        "import sys, torch, sspn_ops\n"
+        "x = torch.rand(1, 1, 8, 8, requires_grad=True); a = torch.rand(1, 8, 8, 8) / 8\n"
+        "sspn_ops.dilated_propagate(x, a, iterations=2).sum().backward()\n"
+        "sspn_ops.deformable_propagate(x, torch.rand(1, 9, 8, 8), torch.randn(1, 18, 8, 8)).sum().backward()\n"
+        "print('torch._dynamo' in sys.modules)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out.stderr
 

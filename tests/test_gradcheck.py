@@ -1,8 +1,9 @@
 """float64 gradcheck of each backend's own backward kernel (not autograd through a loop)."""
+
 import pytest
 import torch
-
 from propagate_cases import Case, fast_backends, make_inputs
+
 from sspn_ops import dilated_propagate
 
 CASES = [
@@ -23,7 +24,14 @@ def test_gradcheck(backend, case):
 
     def fn(*ts):
         kw = dict(zip(names, ts))
-        return dilated_propagate(kw["x"], kw["affinity"], confidence=kw.get("confidence"), sparse=kw.get("sparse"),
-                                 sparse_weight=kw.get("sparse_weight"), backend=backend, **case.options())
+        return dilated_propagate(
+            kw["x"],
+            kw["affinity"],
+            confidence=kw.get("confidence"),
+            sparse=kw.get("sparse"),
+            sparse_weight=kw.get("sparse_weight"),
+            backend=backend,
+            **case.options(),
+        )
 
     assert torch.autograd.gradcheck(fn, tuple(inputs[n] for n in names), eps=1e-6, atol=1e-8, rtol=1e-6)

@@ -1,5 +1,6 @@
 """The package's layers (docs/design.md, "Layers"): every module imports only from its own floor
 or below, none imports another module's private names, and the import graph has no cycles."""
+
 import ast
 from pathlib import Path
 
@@ -12,12 +13,19 @@ PACKAGE = ROOT / "sspn_ops"
 # and those below. Within floor 4, training may use completion (datasets read depth files and
 # sample points with it), and models use compat's propagation modules; never the other way.
 FLOORS = {
-    "spec": 0, "metrics": 0,
+    "spec": 0,
+    "metrics": 0,
     "backends": 1,
     "ops": 2,
-    "nn": 3, "models": 3, "compat": 3,
-    "completion": 4, "bench": 4, "training": 4,
-    "__init__": 5, "cli": 6, "__main__": 7,
+    "nn": 3,
+    "models": 3,
+    "compat": 3,
+    "completion": 4,
+    "bench": 4,
+    "training": 4,
+    "__init__": 5,
+    "cli": 6,
+    "__main__": 7,
 }
 SIDEWAYS = {("training", "completion"), ("models", "compat")}  # allowed imports between folders of one floor
 BENCHMARK_FLOOR = 5  # benchmarks/ scripts may use everything but the CLI
@@ -74,7 +82,9 @@ def test_imports_go_down(path):
             assert ok, f"{path.relative_to(ROOT)}:{line} imports {t} (floor {FLOORS[other]}) from floor {FLOORS[me]}"
 
 
-@pytest.mark.parametrize("path", sources(PACKAGE) + sources(ROOT / "benchmarks"), ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize(
+    "path", sources(PACKAGE) + sources(ROOT / "benchmarks"), ids=lambda p: str(p.relative_to(ROOT))
+)
 def test_no_private_names_cross_modules(path):
     for target, names, line in imports_of(path):
         private = [n for n in names if n.startswith("_") and n != "_C"]
@@ -85,8 +95,9 @@ def test_no_private_names_cross_modules(path):
 
 
 def test_only_the_extension_loader_imports_the_compiled_module():
-    importers = [p for p in sources(PACKAGE) for target, names, _ in imports_of(p)
-                 if target.endswith("._C") or "_C" in names]
+    importers = [
+        p for p in sources(PACKAGE) for target, names, _ in imports_of(p) if target.endswith("._C") or "_C" in names
+    ]
     assert [p.relative_to(ROOT).as_posix() for p in importers] == ["sspn_ops/backends/cpu/extension.py"]
 
 
@@ -96,8 +107,9 @@ def test_the_import_graph_has_no_cycles():
         deps = set()
         for target, names, _ in imports_of(path):
             for t in [target] + [f"{target}.{n}" for n in names]:
-                if (PACKAGE.parent / (t.replace(".", "/") + ".py")).exists() or \
-                        (PACKAGE.parent / t.replace(".", "/") / "__init__.py").exists():
+                if (PACKAGE.parent / (t.replace(".", "/") + ".py")).exists() or (
+                    PACKAGE.parent / t.replace(".", "/") / "__init__.py"
+                ).exists():
                     deps.add(t)
         graph[module_name(path)] = deps - {module_name(path)}
     state = {}
@@ -106,7 +118,7 @@ def test_the_import_graph_has_no_cycles():
         state[node] = "open"
         for dep in graph.get(node, ()):
             if state.get(dep) == "open":
-                raise AssertionError(" -> ".join(stack[stack.index(dep):] + [dep]) if dep in stack else dep)
+                raise AssertionError(" -> ".join(stack[stack.index(dep) :] + [dep]) if dep in stack else dep)
             if dep not in state:
                 visit(dep, stack + [dep])
         state[node] = "done"

@@ -1,8 +1,9 @@
 """Non-contiguous and channels_last inputs, the sizes at the edges of the contract."""
+
 import pytest
 import torch
-
 from propagate_cases import Case, call, make_inputs
+
 from sspn_ops import dilated_propagate, reference
 
 
@@ -25,11 +26,16 @@ def test_expanded_batch_broadcast_input():
     case = Case(batch=3, height=7, width=7)
     inputs = make_inputs(case, dtype=torch.float32)
     inputs["affinity"] = inputs["affinity"][:1].expand(3, -1, -1, -1)
-    torch.testing.assert_close(call(dilated_propagate, inputs, case, backend="cpu"), call(reference.dilated_propagate, inputs, case))
+    torch.testing.assert_close(
+        call(dilated_propagate, inputs, case, backend="cpu"), call(reference.dilated_propagate, inputs, case)
+    )
 
 
-@pytest.mark.parametrize("case", [Case(batch=0), Case(channels=0), Case(height=1, width=1), Case(kernel_size=7, dilation=5, height=3, width=2)],
-                         ids=lambda c: c.id)
+@pytest.mark.parametrize(
+    "case",
+    [Case(batch=0), Case(channels=0), Case(height=1, width=1), Case(kernel_size=7, dilation=5, height=3, width=2)],
+    ids=lambda c: c.id,
+)
 def test_degenerate_sizes(case):
     inputs = make_inputs(case, dtype=torch.float32, requires_grad=True)
     out = call(dilated_propagate, inputs, case, backend="cpu")

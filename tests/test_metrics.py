@@ -1,4 +1,5 @@
 """Metrics against values computed by hand (formulas in sspn_ops/metrics.py)."""
+
 import math
 
 import numpy as np
@@ -24,7 +25,7 @@ def test_hand_computed_values():
     assert m["d125_2"] == pytest.approx(100.0) and m["d125_3"] == pytest.approx(100.0)
     assert m["rmse_mm"] == pytest.approx(1000 * m["rmse"]) and m["mae_mm"] == pytest.approx(500.0)
     # inverse depth in 1/km: 1000/p - 1000/g = 0, 500 - 400, 333.3 - 500
-    assert m["irmse"] == pytest.approx(math.sqrt((100 ** 2 + (1000 / 3 - 500) ** 2) / 3))
+    assert m["irmse"] == pytest.approx(math.sqrt((100**2 + (1000 / 3 - 500) ** 2) / 3))
     assert m["imae"] == pytest.approx((100 + 500 - 1000 / 3) / 3)
 
 
@@ -49,11 +50,14 @@ def test_no_valid_pixel_is_nan():
     assert math.isnan(depth_metrics(np.ones((2, 2)), np.zeros((2, 2)))["rmse"])
 
 
-@pytest.mark.parametrize("pred,gt,message", [
-    (np.ones((2, 2)), np.ones((2, 3)), "same shape"),
-    (np.ones((2, 2, 2, 2)), np.ones((2, 2, 2, 2)), r"\(B,1,H,W\)"),
-    ([1.0], np.ones(1), "must be a torch tensor or numpy array"),
-])
+@pytest.mark.parametrize(
+    "pred,gt,message",
+    [
+        (np.ones((2, 2)), np.ones((2, 3)), "same shape"),
+        (np.ones((2, 2, 2, 2)), np.ones((2, 2, 2, 2)), r"\(B,1,H,W\)"),
+        ([1.0], np.ones(1), "must be a torch tensor or numpy array"),
+    ],
+)
 def test_bad_input(pred, gt, message):
     with pytest.raises((ValueError, TypeError), match=message):
         depth_metrics(pred, gt)

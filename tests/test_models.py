@@ -1,10 +1,17 @@
 """Models: shapes, parameter counts against the paper, torchvision-compatible names, backends, loss."""
+
 import pytest
 import torch
 
+from sspn_ops.models import (
+    MODELS,
+    PAPER_PARAMETERS_M,
+    ResNet34Encoder,
+    build_model,
+    count_parameters,
+    load_torchvision_resnet34,
+)
 from sspn_ops.training.loss import multiscale_l1_loss
-from sspn_ops.models import (MODELS, PAPER_PARAMETERS_M, ResNet34Encoder, build_model, count_parameters,
-                             load_torchvision_resnet34)
 
 
 def torchvision_resnet34_keys() -> list[str]:
@@ -144,10 +151,10 @@ def test_loss_single_scale_is_masked_l1():
 
 def test_loss_weights_and_pooling():
     gt = torch.zeros(1, 1, 4, 4)
-    gt[0, 0, 0, 0], gt[0, 0, 0, 1] = 2.0, 4.0        # one coarse 2x2 cell with mean 3 over its valid pixels
-    coarse = torch.full((1, 1, 2, 2), 5.0)            # error 2 at the one valid coarse cell
+    gt[0, 0, 0, 0], gt[0, 0, 0, 1] = 2.0, 4.0  # one coarse 2x2 cell with mean 3 over its valid pixels
+    coarse = torch.full((1, 1, 2, 2), 5.0)  # error 2 at the one valid coarse cell
     fine = gt.clone()
-    fine[0, 0, 0, 0] = 3.0                           # error 1 at one of two valid pixels: mean 0.5
+    fine[0, 0, 0, 0] = 3.0  # error 1 at one of two valid pixels: mean 0.5
     assert torch.isclose(multiscale_l1_loss([coarse, fine], gt), torch.tensor(1 * 2.0 + 2 * 0.5))
     assert torch.isclose(multiscale_l1_loss([coarse, fine], gt, weights=[1, 0]), torch.tensor(2.0))
     assert multiscale_l1_loss([coarse], torch.zeros(1, 1, 4, 4)) == 0

@@ -1,5 +1,6 @@
 """On a real NYUv2 frame: the fused backend equals the reference at full size, and the SSPN
 schedule carries sparse depth into regions far from any sample, where CSPN's 24 steps cannot."""
+
 import numpy as np
 import pytest
 import torch
@@ -28,8 +29,19 @@ def test_cpu_equals_reference_on_real_depth(real_data):
     g = torch.Generator().manual_seed(0)
     mask = (torch.rand(1, 1, H, W, generator=g) < 0.003).float()
     aff = torch.softmax(torch.randn(1, 8, H, W, generator=g), 1) * 0.95
-    kw = dict(dilation=3, iterations=8, confidence=torch.rand(1, 1, H, W, generator=g), sparse=depth * mask, sparse_weight=mask)
-    torch.testing.assert_close(dilated_propagate(depth * mask, aff, backend="cpu", **kw), reference.dilated_propagate(depth * mask, aff, **kw), rtol=1e-5, atol=1e-5)
+    kw = dict(
+        dilation=3,
+        iterations=8,
+        confidence=torch.rand(1, 1, H, W, generator=g),
+        sparse=depth * mask,
+        sparse_weight=mask,
+    )
+    torch.testing.assert_close(
+        dilated_propagate(depth * mask, aff, backend="cpu", **kw),
+        reference.dilated_propagate(depth * mask, aff, **kw),
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
 def test_schedule_reaches_far_regions_that_cspn_does_not(real_data):
@@ -39,13 +51,21 @@ def test_schedule_reaches_far_regions_that_cspn_does_not(real_data):
     g = torch.Generator().manual_seed(1)
     mask = ((torch.rand(1, 1, H, W, generator=g) < 0.01) & (torch.arange(W) < W // 3)).float()
     sparse = depth * mask
-    cspn = dilated_propagate(sparse, _uniform_affinity(1, H, W), iterations=24, sparse=sparse, sparse_weight=mask,
-                             confidence=mask.clone().fill_(1))
+    cspn = dilated_propagate(
+        sparse,
+        _uniform_affinity(1, H, W),
+        iterations=24,
+        sparse=sparse,
+        sparse_weight=mask,
+        confidence=mask.clone().fill_(1),
+    )
     sizes = [((H + 7) // 8, (W + 7) // 8), ((H + 3) // 4, (W + 3) // 4), ((H + 1) // 2, (W + 1) // 2), (H, W)]
     from sspn_ops import pool_sparse
 
     s0, w0 = pool_sparse(sparse, mask, sizes[0])
-    sspn = coarse_to_fine_propagate(s0, [_uniform_affinity(1, h, w) for h, w in sizes], sparse=sparse, sparse_weight=mask)
+    sspn = coarse_to_fine_propagate(
+        s0, [_uniform_affinity(1, h, w) for h, w in sizes], sparse=sparse, sparse_weight=mask
+    )
     far = (slice(None), slice(None), slice(None), slice(2 * W // 3, None))
     # Reach, not accuracy (affinities here are uniform, not learned): CSPN's 24 one-pixel steps
     # carry nothing past 24 pixels; the dilated coarse-to-fine schedule covers the far region.

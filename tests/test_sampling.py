@@ -1,4 +1,5 @@
 """Keypoint and uniform samplers, and sparse depth taken from a depth map."""
+
 import numpy as np
 import pytest
 
@@ -62,18 +63,24 @@ def test_sparse_from_depth_skips_invalid_depth():
     assert sparse.dtype == np.float32 and mask.dtype == np.float32
 
 
-@pytest.mark.parametrize("call,message", [
-    (lambda: sift_keypoints(np.zeros((8, 8, 4), np.uint8)), r"shape \(H,W,3\)"),
-    (lambda: sift_keypoints(np.zeros((8, 8, 3), np.uint8), 0), "max_points must be an integer >= 1, got 0"),
-    (lambda: sift_keypoints(np.zeros((8, 8, 3), np.int32)), "uint8"),
-    (lambda: sift_keypoints([[0]]), "numpy array or torch tensor"),
-    (lambda: fast_keypoints(np.zeros((8, 8), np.uint8), threshold=300), "threshold"),
-    (lambda: uniform_points((0, 5), 3), "shape must be"),
-    (lambda: uniform_points((4, 5), 0), "count must be an integer >= 1, got 0"),
-    (lambda: sparse_from_depth(np.ones((4, 4)), np.array([[4, 0]])), "inside the 4x4 image"),
-    (lambda: sparse_from_depth(np.ones((4, 4)), np.array([1, 2])), r"\(N,2\)"),
-    (lambda: sift_keypoints(np.zeros((8, 8, 3), np.uint8), mask=np.ones((4, 4))), "mask must have the image's shape"),
-])
+@pytest.mark.parametrize(
+    "call,message",
+    [
+        (lambda: sift_keypoints(np.zeros((8, 8, 4), np.uint8)), r"shape \(H,W,3\)"),
+        (lambda: sift_keypoints(np.zeros((8, 8, 3), np.uint8), 0), "max_points must be an integer >= 1, got 0"),
+        (lambda: sift_keypoints(np.zeros((8, 8, 3), np.int32)), "uint8"),
+        (lambda: sift_keypoints([[0]]), "numpy array or torch tensor"),
+        (lambda: fast_keypoints(np.zeros((8, 8), np.uint8), threshold=300), "threshold"),
+        (lambda: uniform_points((0, 5), 3), "shape must be"),
+        (lambda: uniform_points((4, 5), 0), "count must be an integer >= 1, got 0"),
+        (lambda: sparse_from_depth(np.ones((4, 4)), np.array([[4, 0]])), "inside the 4x4 image"),
+        (lambda: sparse_from_depth(np.ones((4, 4)), np.array([1, 2])), r"\(N,2\)"),
+        (
+            lambda: sift_keypoints(np.zeros((8, 8, 3), np.uint8), mask=np.ones((4, 4))),
+            "mask must have the image's shape",
+        ),
+    ],
+)
 def test_bad_input(call, message):
     with pytest.raises((ValueError, TypeError), match=message):
         call()

@@ -1,4 +1,5 @@
 """The SSPN coarse-to-fine schedule and sparse pooling."""
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -26,21 +27,33 @@ def test_schedule_equals_the_hand_written_loop():
         if s:
             state = F.interpolate(state, size=sizes[s], mode="bilinear", align_corners=False)
         sp, sw = pool_sparse(sparse, mask, sizes[s]) if sizes[s] != tuple(sparse.shape[-2:]) else (sparse, mask)
-        state = reference.dilated_propagate(state, a, dilation=2 + s, iterations=8, confidence=q, sparse=sp, sparse_weight=sw)
+        state = reference.dilated_propagate(
+            state, a, dilation=2 + s, iterations=8, confidence=q, sparse=sp, sparse_weight=sw
+        )
     torch.testing.assert_close(got, state, rtol=0, atol=1e-12)
 
 
 def test_return_all_and_configurable_schedule():
     init, affs, confs, sparse, mask, sizes = _pyramid(scales=3, H=24, W=24)
-    outs = coarse_to_fine_propagate(init, affs, confidences=confs, iterations=[2, 3, 4], dilations=[1, 1, 2], return_all=True)
+    outs = coarse_to_fine_propagate(
+        init, affs, confidences=confs, iterations=[2, 3, 4], dilations=[1, 1, 2], return_all=True
+    )
     assert [tuple(o.shape[-2:]) for o in outs] == sizes
 
 
 def test_gradients_through_schedule_match_reference():
     init, affs, confs, sparse, mask, _ = _pyramid(H=24, W=32)
     leaves = [init.requires_grad_()] + [a.requires_grad_() for a in affs] + [q.requires_grad_() for q in confs]
-    got = torch.autograd.grad(coarse_to_fine_propagate(init, affs, confidences=confs, sparse=sparse, sparse_weight=mask, backend="cpu").sum(), leaves)
-    want = torch.autograd.grad(coarse_to_fine_propagate(init, affs, confidences=confs, sparse=sparse, sparse_weight=mask, backend="reference").sum(), leaves)
+    got = torch.autograd.grad(
+        coarse_to_fine_propagate(init, affs, confidences=confs, sparse=sparse, sparse_weight=mask, backend="cpu").sum(),
+        leaves,
+    )
+    want = torch.autograd.grad(
+        coarse_to_fine_propagate(
+            init, affs, confidences=confs, sparse=sparse, sparse_weight=mask, backend="reference"
+        ).sum(),
+        leaves,
+    )
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-9)
 
@@ -105,10 +118,15 @@ def test_modules():
     m = DilatedPropagation(3, dilation=2, iterations=4, normalize="tgass")
     raw = torch.randn(1, 8, *sizes[-1])
     x = torch.rand(1, 1, *sizes[-1])
-    torch.testing.assert_close(m(x, raw), dilated_propagate(x, normalize_affinity(raw, "tgass"), dilation=2, iterations=4))
+    torch.testing.assert_close(
+        m(x, raw), dilated_propagate(x, normalize_affinity(raw, "tgass"), dilation=2, iterations=4)
+    )
     assert "dilation=2" in repr(m)
     c2f = CoarseToFinePropagation()
-    torch.testing.assert_close(c2f(init, affs, confs, sparse, mask), coarse_to_fine_propagate(init, affs, confidences=confs, sparse=sparse, sparse_weight=mask))
+    torch.testing.assert_close(
+        c2f(init, affs, confs, sparse, mask),
+        coarse_to_fine_propagate(init, affs, confidences=confs, sparse=sparse, sparse_weight=mask),
+    )
     with pytest.raises(ValueError, match="padding must be one of"):
         DilatedPropagation(padding="edge")
     with pytest.raises(ValueError, match="kernel_size must be odd"):

@@ -1,5 +1,6 @@
 """Training: one step per model, resume replays the loss curve, two-process DDP matches one process,
 the train/eval commands."""
+
 import csv
 import os
 import subprocess
@@ -14,11 +15,11 @@ h5py = pytest.importorskip("h5py")
 cv2 = pytest.importorskip("cv2")
 
 from sspn_ops.cli.main import main  # noqa: E402
-from sspn_ops.training.data import NYUv2H5, SparseSampler  # noqa: E402
 from sspn_ops.models import MODELS  # noqa: E402
+from sspn_ops.training.data import NYUv2H5, SparseSampler  # noqa: E402
 from sspn_ops.training.loop import TrainConfig, train  # noqa: E402
 
-H, W = 64, 96        # the frames on disk; most tests train on a 32x48 crop of them
+H, W = 64, 96  # the frames on disk; most tests train on a 32x48 crop of them
 CROP = (32, 48)
 
 
@@ -78,7 +79,9 @@ def test_resume_replays_the_loss_curve(frames, tmp_path):
 
 def test_resume_refuses_a_different_batch_layout(frames, tmp_path):
     train(config(tmp_path / "c", max_steps=1), dataset(frames))
-    with pytest.raises(ValueError, match=r"trained with batch_size 2 and 2 steps per epoch; this run has batch_size 1 and 4"):
+    with pytest.raises(
+        ValueError, match=r"trained with batch_size 2 and 2 steps per epoch; this run has batch_size 1 and 4"
+    ):
         train(config(tmp_path / "c", batch_size=1), dataset(frames), resume=True)
 
 
@@ -117,15 +120,55 @@ def test_ddp_two_processes_match_one(frames, tmp_path):
     # per-process batch norm (the CPU has no SyncBatchNorm) sees the statistics of the global batch.
     # At 64x96 (not smaller) the stride-32 batch norm has enough pixels that float32 rounding of
     # batch 1 vs batch 2 convolutions stays at 1e-7 instead of being amplified.
-    common = ["train", "--model", "sspn", "--train", str(frames / "00000.h5"), "--repeat", "4", "--no-augment",
-              "--sampling", "keypoint", "--crop", f"{H},{W}", "--batch-size", "2", "--epochs", "2", "--device", "cpu",
-              "--no-plot", "--quiet"]
-    one = subprocess.run([sys.executable, "-m", "sspn_ops", *common, "--out", str(tmp_path / "one")],
-                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    common = [
+        "train",
+        "--model",
+        "sspn",
+        "--train",
+        str(frames / "00000.h5"),
+        "--repeat",
+        "4",
+        "--no-augment",
+        "--sampling",
+        "keypoint",
+        "--crop",
+        f"{H},{W}",
+        "--batch-size",
+        "2",
+        "--epochs",
+        "2",
+        "--device",
+        "cpu",
+        "--no-plot",
+        "--quiet",
+    ]
+    one = subprocess.run(
+        [sys.executable, "-m", "sspn_ops", *common, "--out", str(tmp_path / "one")],
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert one.returncode == 0, one.stderr
-    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                          "-m", "sspn_ops", *common, "--out", str(tmp_path / "two")],
-                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    two = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "sspn_ops",
+            *common,
+            "--out",
+            str(tmp_path / "two"),
+        ],
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert two.returncode == 0, two.stderr[-3000:]
     a, b = _log(tmp_path / "one" / "train_log.csv"), _log(tmp_path / "two" / "train_log.csv")
     assert len(a) == len(b) == 4
@@ -149,19 +192,68 @@ def test_ddp_averages_the_gradients_of_different_frames(frames, tmp_path):
     lr in the sign of its gradient, so an averaged gradient leaves a difference of ~lr in a
     large share of the parameters, far above the rounding-level difference (< 5e-5 on average)
     of the test above."""
-    common = ["train", "--model", "sspn", "--no-augment", "--sampling", "keypoint", "--crop", f"{H},{W}",
-              "--epochs", "1", "--device", "cpu", "--no-plot", "--quiet"]
+    common = [
+        "train",
+        "--model",
+        "sspn",
+        "--no-augment",
+        "--sampling",
+        "keypoint",
+        "--crop",
+        f"{H},{W}",
+        "--epochs",
+        "1",
+        "--device",
+        "cpu",
+        "--no-plot",
+        "--quiet",
+    ]
     pair = [str(frames / "00000.h5"), str(frames / "00002.h5")]
-    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                          "-m", "sspn_ops", *common, "--train", *pair, "--batch-size", "2", "--out", str(tmp_path / "two")],
-                         env=_cli_env(), capture_output=True, text=True, timeout=300)
+    two = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "sspn_ops",
+            *common,
+            "--train",
+            *pair,
+            "--batch-size",
+            "2",
+            "--out",
+            str(tmp_path / "two"),
+        ],
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert two.returncode == 0, two.stderr[-3000:]
     wd = torch.load(tmp_path / "two" / "last.pt", weights_only=False)["model"]
     params = [k for k in wd if "running_" not in k and "num_batches" not in k]
     for i, frame in enumerate(pair):
-        one = subprocess.run([sys.executable, "-m", "sspn_ops", *common, "--train", frame, "--batch-size", "1",
-                              "--out", str(tmp_path / f"one{i}")], env=_cli_env(), capture_output=True, text=True,
-                             timeout=300)
+        one = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "sspn_ops",
+                *common,
+                "--train",
+                frame,
+                "--batch-size",
+                "1",
+                "--out",
+                str(tmp_path / f"one{i}"),
+            ],
+            env=_cli_env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert one.returncode == 0, one.stderr
         w1 = torch.load(tmp_path / f"one{i}" / "last.pt", weights_only=False)["model"]
         diff = torch.cat([(wd[k] - w1[k]).abs().flatten() for k in params])
@@ -171,12 +263,52 @@ def test_ddp_averages_the_gradients_of_different_frames(frames, tmp_path):
 
 def test_train_and_eval_commands(frames, tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["train", "--model", "cspn", "--train", str(frames), "--val", str(frames / "00001.h5"), "--sampling", "random",
-               "--points", "30", "--crop", f"{CROP[0]},{CROP[1]}", "--epochs", "1", "--batch-size", "2", "--device", "cpu", "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "train",
+            "--model",
+            "cspn",
+            "--train",
+            str(frames),
+            "--val",
+            str(frames / "00001.h5"),
+            "--sampling",
+            "random",
+            "--points",
+            "30",
+            "--crop",
+            f"{CROP[0]},{CROP[1]}",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "2",
+            "--device",
+            "cpu",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert "2 steps: loss" in capsys.readouterr().out
-    rc = main(["eval", "--checkpoint", str(out / "last.pt"), "--root", str(frames), "--sampling", "random", "--points", "30",
-               "--crop", f"{CROP[0]},{CROP[1]}", "--device", "cpu", "--quiet"])
+    rc = main(
+        [
+            "eval",
+            "--checkpoint",
+            str(out / "last.pt"),
+            "--root",
+            str(frames),
+            "--sampling",
+            "random",
+            "--points",
+            "30",
+            "--crop",
+            f"{CROP[0]},{CROP[1]}",
+            "--device",
+            "cpu",
+            "--quiet",
+        ]
+    )
     printed = capsys.readouterr().out
     assert rc == 0
     assert "RMSE m" in printed and "δ1.10 %" in printed and "cspn (random, 30)" in printed
@@ -188,8 +320,27 @@ def test_command_errors_are_one_line(frames, tmp_path, capsys):
     assert err.startswith("sspn-ops eval: error: checkpoint not found") and "\n" not in err
     assert main(["train", "--train", str(frames), "--out", str(tmp_path), "--points", "0", "--device", "cpu"]) == 2
     assert capsys.readouterr().err.strip() == "sspn-ops train: error: --points must be >= 1, got 0"
-    assert main(["train", "--train", str(frames), "--out", str(tmp_path), "--device", "cpu", "--sampling", "lidar",
-                 "--crop", "32,48", "--batch-size", "2", "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--train",
+                str(frames),
+                "--out",
+                str(tmp_path),
+                "--device",
+                "cpu",
+                "--sampling",
+                "lidar",
+                "--crop",
+                "32,48",
+                "--batch-size",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "sampling 'lidar' needs" in capsys.readouterr().err
 
 

@@ -1,9 +1,10 @@
 """backends/warp/launcher.py: recorded launches with parameters set by name, and the forward step's
 pixels-per-thread variants, on Warp's CPU device (the CUDA runs are in test_cuda.py)."""
+
 import pytest
 import torch
-
 from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, call, make_inputs, tensors
+
 from sspn_ops import dilated_propagate, reference
 from sspn_ops.backends.warp import dilated as warp_backend
 
@@ -37,8 +38,10 @@ def test_forward_step_with_several_pixels_per_thread(monkeypatch, fresh_kernels,
         want = call(reference.dilated_propagate, inputs, case)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
         g = torch.randn_like(got)
-        for a, b in zip(torch.autograd.grad(got, tensors(inputs), g),
-                        torch.autograd.grad(want, tensors(inputs), g, allow_unused=True)):
+        for a, b in zip(
+            torch.autograd.grad(got, tensors(inputs), g),
+            torch.autograd.grad(want, tensors(inputs), g, allow_unused=True),
+        ):
             torch.testing.assert_close(a, torch.zeros_like(a) if b is None else b, rtol=0, atol=1e-9)
 
 

@@ -25,6 +25,7 @@ dispatch mode such as fake tensors or functionalisation, functorch transforms, o
 subclasses) and the eager path otherwise. Both call the same kernel functions with the same
 arguments, so their results are bit-identical (tests/test_fast_path.py).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -93,8 +94,12 @@ def tracing(x: Tensor) -> bool:
     """Whether a call must go through the registered custom ops: under dynamo (compile,
     export), a dispatch mode (fake tensors, functionalisation, make_fx), a functorch transform,
     or with a tensor subclass. Each test is a flag read (~0.1 µs)."""
-    return (torch.compiler.is_compiling() or torch._C._len_torch_dispatch_stack() > 0
-            or type(x) not in _PLAIN_TENSORS or torch._C._are_functorch_transforms_active())
+    return (
+        torch.compiler.is_compiling()
+        or torch._C._len_torch_dispatch_stack() > 0
+        or type(x) not in _PLAIN_TENSORS
+        or torch._C._are_functorch_transforms_active()
+    )
 
 
 class _Eager(torch.autograd.Function):
@@ -142,13 +147,17 @@ class BackendOps:
         forward saved none. Where nothing propagated (an empty input, no iterations) x's
         gradient is grad_out and the others are zero, without a kernel."""
         n = len(self.spec.tensors)
-        tensors, states, rest = args[:n], args[n], args[n + 1:]
+        tensors, states, rest = args[:n], args[n], args[n + 1 :]
         options, sparse_grads = rest[:-1], rest[-1]
         x = tensors[0]
         if x.numel() == 0 or _iterations(options) == 0:
-            grads = [grad_out.clone(memory_format=torch.contiguous_format),
-                     *(x.new_empty(0) if t is None else torch.zeros_like(t, memory_format=torch.contiguous_format)
-                       for t in tensors[1:])]
+            grads = [
+                grad_out.clone(memory_format=torch.contiguous_format),
+                *(
+                    x.new_empty(0) if t is None else torch.zeros_like(t, memory_format=torch.contiguous_format)
+                    for t in tensors[1:]
+                ),
+            ]
         else:
             if states is None or states.numel() == 0:
                 # The forward ran without saving (under no_grad, or the op called directly).
@@ -182,8 +191,9 @@ class BackendOps:
         return out if out.dtype is x.dtype else out.to(x.dtype)
 
 
-def register(spec: OpSpec, backend: str, forward_impl: Callable, backward_impl: Callable,
-             check: Callable, device_types=None) -> BackendOps:
+def register(
+    spec: OpSpec, backend: str, forward_impl: Callable, backward_impl: Callable, check: Callable, device_types=None
+) -> BackendOps:
     """Registers ``sspn_ops::<spec.name>_<backend>`` and its ``_backward`` from the two plain
     functions and returns both paths. ``check(tensors, options)`` is the op's argument
     contract: the registered ops run it (they can be called directly, bypassing the public
@@ -203,12 +213,13 @@ def register(spec: OpSpec, backend: str, forward_impl: Callable, backward_impl: 
         states = x.new_empty(spec.states_shape(x.shape, options)) if save_states else x.new_empty(0)
         return x.new_empty(x.shape), states
 
-    fwd = torch.library.custom_op(name, forward_op, mutates_args=(), device_types=device_types,
-                                  schema=spec.forward_schema())
+    fwd = torch.library.custom_op(
+        name, forward_op, mutates_args=(), device_types=device_types, schema=spec.forward_schema()
+    )
     fwd.register_fake(forward_fake)
 
     def backward_op(grad_out, *args):
-        tensors, states, options = args[:n], args[n], args[n + 1:-1]
+        tensors, states, options = args[:n], args[n], args[n + 1 : -1]
         check(tensors, options)
         x = tensors[0]
         check_like("grad_out", grad_out, x, tuple(x.shape))
@@ -225,8 +236,9 @@ def register(spec: OpSpec, backend: str, forward_impl: Callable, backward_impl: 
                 grads[i] = x.new_empty(0)
         return tuple(grads)
 
-    bwd = torch.library.custom_op(f"{name}_backward", backward_op, mutates_args=(), device_types=device_types,
-                                  schema=spec.backward_schema())
+    bwd = torch.library.custom_op(
+        f"{name}_backward", backward_op, mutates_args=(), device_types=device_types, schema=spec.backward_schema()
+    )
     bwd.register_fake(backward_fake)
 
     def setup_context(ctx, inputs, output):
@@ -239,8 +251,13 @@ def register(spec: OpSpec, backend: str, forward_impl: Callable, backward_impl: 
         needs = ctx.needs_input_grad
         sparse_grads = bool(needs[SPARSE[0]] or needs[SPARSE[1]])
         grads = bwd(grad_out, *tensors, states, *ctx.options, sparse_grads)
-        return (*(None if t is None or (i in SPARSE and not sparse_grads) else g
-                  for i, (g, t) in enumerate(zip(grads, tensors))), *(None for _ in range(len(ctx.options) + 1)))
+        return (
+            *(
+                None if t is None or (i in SPARSE and not sparse_grads) else g
+                for i, (g, t) in enumerate(zip(grads, tensors))
+            ),
+            *(None for _ in range(len(ctx.options) + 1)),
+        )
 
     torch.library.register_autograd(name, autograd_backward, setup_context=setup_context)
     ops = BackendOps(spec, forward_impl, backward_impl, fwd, bwd)

@@ -5,6 +5,7 @@ op's checked arguments in, the result out) and a check that is ``None`` when it 
 installation or a sentence saying why not. ``backend=None`` picks, for the inputs' device type,
 the first backend in ``PREFERENCE`` that can run and implements the op.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -40,14 +41,22 @@ class Backend:
 
 def _reference_dilated(tensors: tuple, options: tuple) -> torch.Tensor:
     kernel_size, dilation, iterations, center, padding, inject = options
-    return reference.propagate_unchecked(*tensors, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-                                         center=center, padding=padding, inject=inject)
+    return reference.propagate_unchecked(
+        *tensors,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        center=center,
+        padding=padding,
+        inject=inject,
+    )
 
 
 def _reference_deformable(tensors: tuple, options: tuple) -> torch.Tensor:
     kernel_size, dilation, iterations, inject = options
-    return reference.deformable_unchecked(*tensors, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-                                          inject=inject)
+    return reference.deformable_unchecked(
+        *tensors, kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject
+    )
 
 
 @dataclass(frozen=True)
@@ -76,11 +85,14 @@ BACKENDS: dict[str, Backend] = {
 # Fastest first, per device type.
 PREFERENCE: dict[str, tuple[str, ...]] = {"cpu": ("cpu", "reference"), "cuda": ("warp", "reference")}
 
+
 def register_backend(backend: Backend, prefer_for: tuple[str, ...] = ()) -> None:
     """Adds a backend (used by optional backends); `prefer_for` puts it first for those device types."""
     BACKENDS[backend.name] = backend
     for device_type in prefer_for:
-        PREFERENCE[device_type] = (backend.name,) + tuple(n for n in PREFERENCE.get(device_type, ()) if n != backend.name)
+        PREFERENCE[device_type] = (backend.name,) + tuple(
+            n for n in PREFERENCE.get(device_type, ()) if n != backend.name
+        )
 
 
 def _default(op: str, device_type: str) -> Backend:
@@ -108,7 +120,9 @@ def select_backend(name: Optional[str], device: torch.device, op: str = "dilated
     if b.unavailable_reason is not None:
         raise ValueError(f"backend {name!r} cannot run: {b.unavailable_reason}")
     if not b.runs_on(device_type):
-        raise ValueError(f"backend {name!r} runs on {' and '.join(b.device_types)} tensors, but the inputs are on {device}")
+        raise ValueError(
+            f"backend {name!r} runs on {' and '.join(b.device_types)} tensors, but the inputs are on {device}"
+        )
     return b
 
 

@@ -1,4 +1,5 @@
 """Command-line argument types shared by ``sspn-ops bench`` and the scripts in benchmarks/."""
+
 from __future__ import annotations
 
 import argparse
@@ -10,6 +11,7 @@ def csv_choices(choices: Sequence[str], what: str) -> Callable[[str], list[str]]
 
     A name not in `choices` is an ``argparse.ArgumentTypeError`` that quotes it and lists the
     choices, so argparse prints one usage line instead of a traceback."""
+
     def parse(value: str) -> list[str]:
         items = [v.strip() for v in value.split(",") if v.strip()]
         bad = [v for v in items if v not in choices]

@@ -7,6 +7,7 @@ the wall time of a call is its fixed cost: argument checks, dispatch, allocation
 measurements are interleaved (every implementation once per round, medians over rounds), so a
 noisy shared machine shifts all of them alike and the ratios hold.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,8 @@ import torch
 import torch.nn.functional as F
 
 from ..backends.cpu import dilated as cpu_backend
-from ..backends.warp import dilated as warp_backend
 from ..backends.registry import select_backend
+from ..backends.warp import dilated as warp_backend
 from ..ops.deformable import deformable_propagate
 from ..ops.dilated import dilated_propagate
 
@@ -57,8 +58,9 @@ def _calls(t: dict, backend: str) -> dict[str, Callable]:
     calls = {
         "F.conv2d": lambda: F.conv2d(x, t["weight"], padding=1),
         "dilated_propagate": lambda: dilated_propagate(x, a),
-        "dilated_propagate, conf+sparse, 8 it": lambda: dilated_propagate(x, a, confidence=q, sparse=s, sparse_weight=sw,
-                                                                          iterations=8),
+        "dilated_propagate, conf+sparse, 8 it": lambda: dilated_propagate(
+            x, a, confidence=q, sparse=s, sparse_weight=sw, iterations=8
+        ),
         "deformable_propagate": lambda: deformable_propagate(x, t["aff9"], t["offset"]),
     }
     ops = {"cpu": cpu_backend.OPS, "warp": warp_backend.OPS}.get(backend)
@@ -66,7 +68,8 @@ def _calls(t: dict, backend: str) -> dict[str, Callable]:
         # The registered custom op with its autograd, called as the traced path calls it: what
         # every eager call cost before the fast path.
         calls["dilated_propagate via torch.library"] = lambda: ops.run(
-            (x, a, None, None, None), (3, 1, 1, "current", "zeros", "after"), path="custom-op")
+            (x, a, None, None, None), (3, 1, 1, "current", "zeros", "after"), path="custom-op"
+        )
     return calls
 
 
@@ -91,8 +94,9 @@ def call_table(device: torch.device, mode: str, size: Optional[int] = None) -> d
     return calls
 
 
-def host_overhead(device: str = "cpu", size: Optional[int] = None, number: int = 200, rounds: int = 15,
-                  threads: Optional[int] = 1) -> list[CallCost]:
+def host_overhead(
+    device: str = "cpu", size: Optional[int] = None, number: int = 200, rounds: int = 15, threads: Optional[int] = 1
+) -> list[CallCost]:
     """Median microseconds per call of each call of `call_table`, forward (no grad) and
     forward+backward."""
     dev = torch.device(device)
@@ -158,8 +162,11 @@ def first_call(device: str = "cpu") -> dict:
 
 def format_call_costs(results: list[CallCost], title: str) -> str:
     width = max(len(r.name) for r in results)
-    lines = [title, f"{'call':<{width}}  {'mode':<16}  {'µs/call':>9}  {'vs F.conv2d':>11}",
-             f"{'-' * width}  {'-' * 16}  {'-' * 9}  {'-' * 11}"]
+    lines = [
+        title,
+        f"{'call':<{width}}  {'mode':<16}  {'µs/call':>9}  {'vs F.conv2d':>11}",
+        f"{'-' * width}  {'-' * 16}  {'-' * 9}  {'-' * 11}",
+    ]
     lines += [f"{r.name:<{width}}  {r.mode:<16}  {r.us:9.1f}  {r.ratio:10.1f}x" for r in results]
     return "\n".join(lines)
 

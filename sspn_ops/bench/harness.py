@@ -5,6 +5,7 @@ Implementations: ``cpu`` (or any backend name), ``reference`` (eager PyTorch) an
 (``torch.compile(fullgraph=True)`` of the reference). Ratios are against the eager reference and
 the compiled reference of the same run; medians of `repeat` runs after `warmup` runs.
 """
+
 from __future__ import annotations
 
 import platform
@@ -16,9 +17,9 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
+from ..ops.dilated import dilated_propagate
 from ..spec import reference
 from .memory import peak_memory
-from ..ops.dilated import dilated_propagate
 from .workloads import WORKLOADS, Workload, trainable_tensors
 
 MODES = ("forward", "forward+backward")
@@ -157,7 +158,9 @@ def make_step(workload: Workload, impl: str, mode: str, inputs: dict, device: to
     return captured(once, device)
 
 
-def measure(workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device) -> Measurement:
+def measure(
+    workload: Workload, impl: str, mode: str, inputs: dict, *, repeat: int, warmup: int, device: torch.device
+) -> Measurement:
     """Times one implementation of one workload in one mode (medians of `repeat` runs after
     `warmup`); peak memory from one extra run."""
     once = make_step(workload, impl, mode, inputs, device)

@@ -6,6 +6,7 @@ freed heap memory to the OS (``malloc_trim``) and emptying the kernels' workspac
 memory reused from earlier runs is counted again. It is a process-level measure: anything else
 the process allocates meanwhile counts too.
 """
+
 from __future__ import annotations
 
 import ctypes

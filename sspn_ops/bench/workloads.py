@@ -6,6 +6,7 @@ the pytest-benchmark suites, so that both time exactly the same thing.
 - ``cspn``: CSPN's 24 full-resolution 3x3 iterations, centre on h0, sparse replaced after
   every step.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -35,7 +36,9 @@ def _sparse_depth(B: int, H: int, W: int, gen: torch.Generator, density: float =
     return depth * mask, mask
 
 
-def _sspn_inputs(batch: int, height: int, width: int, device="cpu", dtype=torch.float32, requires_grad=False, seed=0, scales: int = 4) -> dict:
+def _sspn_inputs(
+    batch: int, height: int, width: int, device="cpu", dtype=torch.float32, requires_grad=False, seed=0, scales: int = 4
+) -> dict:
     gen = torch.Generator().manual_seed(seed)
     sizes = [(max(1, height >> (scales - 1 - s)), max(1, width >> (scales - 1 - s))) for s in range(scales)]
     sparse, mask = _sparse_depth(batch, height, width, gen)
@@ -44,7 +47,8 @@ def _sspn_inputs(batch: int, height: int, width: int, device="cpu", dtype=torch.
         "initial": 1 + 9 * torch.rand(batch, 1, h0, w0, generator=gen),
         "affinities": [normalize_affinity(torch.randn(batch, 8, h, w, generator=gen), "tgass") for h, w in sizes],
         "confidences": [torch.rand(batch, 1, h, w, generator=gen) for h, w in sizes],
-        "sparse": [], "sparse_weight": [],
+        "sparse": [],
+        "sparse_weight": [],
     }
     for size in sizes:
         s, m = pool_sparse(sparse, mask, size)
@@ -58,25 +62,44 @@ def _sspn_run(prop: PropagateFn, inputs: dict) -> Tensor:
     for s, aff in enumerate(inputs["affinities"]):
         if s > 0:
             state = F.interpolate(state, size=aff.shape[-2:], mode="bilinear", align_corners=False)
-        state = prop(state, aff, kernel_size=3, dilation=2 + s, iterations=8, confidence=inputs["confidences"][s],
-                     sparse=inputs["sparse"][s], sparse_weight=inputs["sparse_weight"][s])
+        state = prop(
+            state,
+            aff,
+            kernel_size=3,
+            dilation=2 + s,
+            iterations=8,
+            confidence=inputs["confidences"][s],
+            sparse=inputs["sparse"][s],
+            sparse_weight=inputs["sparse_weight"][s],
+        )
     return state
 
 
-def _cspn_inputs(batch: int, height: int, width: int, device="cpu", dtype=torch.float32, requires_grad=False, seed=0) -> dict:
+def _cspn_inputs(
+    batch: int, height: int, width: int, device="cpu", dtype=torch.float32, requires_grad=False, seed=0
+) -> dict:
     gen = torch.Generator().manual_seed(seed)
     sparse, mask = _sparse_depth(batch, height, width, gen)
     inputs = {
         "initial": 1 + 9 * torch.rand(batch, 1, height, width, generator=gen),
         "affinity": normalize_affinity(torch.randn(batch, 8, height, width, generator=gen), "abs"),
-        "sparse": sparse, "sparse_weight": mask,
+        "sparse": sparse,
+        "sparse_weight": mask,
     }
     return _to(inputs, device, dtype, requires_grad, ("initial", "affinity"))
 
 
 def _cspn_run(prop: PropagateFn, inputs: dict) -> Tensor:
-    return prop(inputs["initial"], inputs["affinity"], kernel_size=3, dilation=1, iterations=24, center="initial",
-                sparse=inputs["sparse"], sparse_weight=inputs["sparse_weight"])
+    return prop(
+        inputs["initial"],
+        inputs["affinity"],
+        kernel_size=3,
+        dilation=1,
+        iterations=24,
+        center="initial",
+        sparse=inputs["sparse"],
+        sparse_weight=inputs["sparse_weight"],
+    )
 
 
 def _to(inputs: dict, device, dtype, requires_grad: bool, trainable: tuple[str, ...]) -> dict:
@@ -89,8 +112,12 @@ def _to(inputs: dict, device, dtype, requires_grad: bool, trainable: tuple[str, 
 
 
 WORKLOADS: dict[str, Workload] = {
-    "sspn": Workload("sspn", "SSPN schedule: 4 scales x 8 iterations, dilation 2-5, confidence + sparse", _sspn_inputs, _sspn_run),
-    "cspn": Workload("cspn", "CSPN: 24 full-resolution 3x3 iterations, centre h0, sparse replaced", _cspn_inputs, _cspn_run),
+    "sspn": Workload(
+        "sspn", "SSPN schedule: 4 scales x 8 iterations, dilation 2-5, confidence + sparse", _sspn_inputs, _sspn_run
+    ),
+    "cspn": Workload(
+        "cspn", "CSPN: 24 full-resolution 3x3 iterations, centre h0, sparse replaced", _cspn_inputs, _cspn_run
+    ),
 }
 
 

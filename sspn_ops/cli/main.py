@@ -1,4 +1,5 @@
 """The ``sspn-ops`` command (also ``python -m sspn_ops``)."""
+
 from __future__ import annotations
 
 import argparse
@@ -24,34 +25,58 @@ def build_parser() -> argparse.ArgumentParser:
     from ..backends.registry import BACKENDS
     from ..bench.harness import MODES
 
-    parser = argparse.ArgumentParser(prog="sspn-ops", description="Fast dilated spatial propagation (Sparse SPN) for PyTorch.")
+    parser = argparse.ArgumentParser(
+        prog="sspn-ops", description="Fast dilated spatial propagation (Sparse SPN) for PyTorch."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    b = sub.add_parser("bench", help="time our backends against the eager and compiled PyTorch reference",
-                       description="Times the SSPN schedule and CSPN's 24 iterations, forward and forward+backward, "
-                                   "with each implementation in one run, and prints medians, speed-ups and peak memory.")
+    b = sub.add_parser(
+        "bench",
+        help="time our backends against the eager and compiled PyTorch reference",
+        description="Times the SSPN schedule and CSPN's 24 iterations, forward and forward+backward, "
+        "with each implementation in one run, and prints medians, speed-ups and peak memory.",
+    )
     b.add_argument("--height", type=_positive, default=640, help="image height in pixels (default 640)")
     b.add_argument("--width", type=_positive, default=960, help="image width in pixels (default 960)")
     b.add_argument("--batch", type=_positive, default=1, help="batch size (default 1)")
     b.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    b.add_argument("--workloads", type=csv_choices(tuple(WORKLOADS), "workload"), default=list(WORKLOADS),
-                   help=f"comma-separated, from {', '.join(WORKLOADS)} (default all)")
+    b.add_argument(
+        "--workloads",
+        type=csv_choices(tuple(WORKLOADS), "workload"),
+        default=list(WORKLOADS),
+        help=f"comma-separated, from {', '.join(WORKLOADS)} (default all)",
+    )
     impls = tuple(n for n in BACKENDS if n != "reference") + ("reference", "compiled")
     impls = impls + tuple(f"{i}+graph" for i in impls)
-    b.add_argument("--impls", type=csv_choices(impls, "implementation"), default=None,
-                   help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, "
-                        "compiled; on CUDA also each of them captured whole in a CUDA graph, '+graph')")
-    b.add_argument("--modes", type=csv_choices(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)")
-    b.add_argument("--no-compile", action="store_true", help="skip torch.compile of the reference (its compilation takes minutes on 2 cores)")
-    b.add_argument("--repeat", type=_positive, default=10, help="timed runs per measurement; the median is reported (default 10)")
+    b.add_argument(
+        "--impls",
+        type=csv_choices(impls, "implementation"),
+        default=None,
+        help="comma-separated, from " + ", ".join(impls) + " (default: the device's fastest backend, reference, "
+        "compiled; on CUDA also each of them captured whole in a CUDA graph, '+graph')",
+    )
+    b.add_argument(
+        "--modes", type=csv_choices(MODES, "mode"), default=list(MODES), help="forward, forward+backward (default both)"
+    )
+    b.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="skip torch.compile of the reference (its compilation takes minutes on 2 cores)",
+    )
+    b.add_argument(
+        "--repeat", type=_positive, default=10, help="timed runs per measurement; the median is reported (default 10)"
+    )
     b.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
     b.add_argument("--threads", type=_positive, default=None, help="torch.set_num_threads before measuring")
     b.add_argument("--json", metavar="FILE", help="also write the measurements as JSON")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     host = b.add_mutually_exclusive_group()
-    host.add_argument("--host-only", action="store_true",
-                      help="only the cost of a call: a tiny input against F.conv2d (1 thread on the CPU), and the "
-                           "first call in a fresh process")
+    host.add_argument(
+        "--host-only",
+        action="store_true",
+        help="only the cost of a call: a tiny input against F.conv2d (1 thread on the CPU), and the "
+        "first call in a fresh process",
+    )
     host.add_argument("--no-host", action="store_true", help="skip the call-cost table printed after the workloads")
 
     sub.add_parser("backends", help="list the backends and why any cannot run here")
@@ -96,18 +121,31 @@ def _bench(args: argparse.Namespace) -> int:
                 select_backend(base, device)
             except ValueError as exc:
                 raise SystemExit(f"sspn-ops bench: {exc}")
-    results = run_comparison(workloads=args.workloads, impls=impls, modes=args.modes, batch=args.batch,
-                             height=args.height, width=args.width, device=args.device, repeat=args.repeat,
-                             warmup=args.warmup, progress=not args.quiet)
+    results = run_comparison(
+        workloads=args.workloads,
+        impls=impls,
+        modes=args.modes,
+        batch=args.batch,
+        height=args.height,
+        width=args.width,
+        device=args.device,
+        repeat=args.repeat,
+        warmup=args.warmup,
+        progress=not args.quiet,
+    )
     fewer = "; the eager reference gets a third as many" if device.type == "cpu" else ""
-    title = (f"B={args.batch} {args.width}x{args.height} fp32 on {machine_description(device)}\n"
-             f"(median of {args.repeat} runs{fewer})")
+    title = (
+        f"B={args.batch} {args.width}x{args.height} fp32 on {machine_description(device)}\n"
+        f"(median of {args.repeat} runs{fewer})"
+    )
     print(format_table(results, title))
     from ..backends.warp import dilated as warp_backend
 
     for (dtype, dev, module, config), seconds in warp_backend.first_call_seconds().items():
-        print(f"warp first call on {dev} ({module}, {dtype}, kernel_size {config[0]}): {seconds:.2f} s "
-              "(kernel build, or load from Warp's kernel cache)")
+        print(
+            f"warp first call on {dev} ({module}, {dtype}, kernel_size {config[0]}): {seconds:.2f} s "
+            "(kernel build, or load from Warp's kernel cache)"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"title": title, "results": to_dicts(results)}, f, indent=2)
@@ -119,8 +157,8 @@ def _bench(args: argparse.Namespace) -> int:
 def _print_call_costs(device, args: argparse.Namespace) -> None:
     import torch
 
-    from ..bench.harness import machine_description
     from ..bench.call_cost import first_call, format_call_costs, format_first_call, host_overhead
+    from ..bench.harness import machine_description
 
     threads = torch.get_num_threads()
     if device.type == "cpu":

@@ -6,6 +6,7 @@
 
 Library errors become one line ``sspn-ops CMD: error: ...`` on stderr and exit status 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,31 +32,53 @@ def _data_options(p: argparse.ArgumentParser, *, training: bool) -> None:
     from ..training.data import DATASETS, SAMPLINGS
 
     g = p.add_argument_group("data")
-    g.add_argument("--data", choices=tuple(DATASETS), default="nyu",
-                   help="nyu: sparse-to-dense .h5 files; kitti: depth-completion folders; folder: root/rgb + root/depth")
-    g.add_argument("--sampling", choices=SAMPLINGS, default=None,
-                   help="sparse depth: keypoint (SIFT; the default for nyu and folder), random, lidar (KITTI's "
-                        "velodyne_raw; the default for kitti)")
+    g.add_argument(
+        "--data",
+        choices=tuple(DATASETS),
+        default="nyu",
+        help="nyu: sparse-to-dense .h5 files; kitti: depth-completion folders; folder: root/rgb + root/depth",
+    )
+    g.add_argument(
+        "--sampling",
+        choices=SAMPLINGS,
+        default=None,
+        help="sparse depth: keypoint (SIFT; the default for nyu and folder), random, lidar (KITTI's "
+        "velodyne_raw; the default for kitti)",
+    )
     g.add_argument("--points", type=int, default=800, help="at most this many samples (default 800)")
-    g.add_argument("--crop", type=_size, default=None, help="H,W crop (default: NYU 448,608 centre; KITTI 240,1216 bottom; folder none)")
+    g.add_argument(
+        "--crop",
+        type=_size,
+        default=None,
+        help="H,W crop (default: NYU 448,608 centre; KITTI 240,1216 bottom; folder none)",
+    )
     g.add_argument("--size", type=_size, default=None, help="H,W to resize to after cropping (default: keep)")
-    g.add_argument("--depth-scale", default="1000", help="folder data: units per metre of the depth images (default 1000)")
+    g.add_argument(
+        "--depth-scale", default="1000", help="folder data: units per metre of the depth images (default 1000)"
+    )
     g.add_argument("--cache-dir", default=None, help="keep SIFT keypoints here across workers and runs")
     g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda (default auto)")
-    g.add_argument("--backend", default=None, help="propagation backend (default: fastest; 'reference' for plain PyTorch)")
+    g.add_argument(
+        "--backend", default=None, help="propagation backend (default: fastest; 'reference' for plain PyTorch)"
+    )
 
 
 def add_training_commands(sub) -> None:
     from ..models import MODELS
     from ..training.loop import AMP_MODES, LOGGERS
 
-    t = sub.add_parser("train", help="train SSPN, CSPN or NLSPN (DDP under torchrun)",
-                       description="Trains a depth-completion model with Adam and an exponential LR decay per epoch, "
-                                   "evaluating every epoch; writes last.pt, train_log.csv, eval_log.csv and curves.png "
-                                   "into --out. Run under torchrun for several GPUs or nodes.")
+    t = sub.add_parser(
+        "train",
+        help="train SSPN, CSPN or NLSPN (DDP under torchrun)",
+        description="Trains a depth-completion model with Adam and an exponential LR decay per epoch, "
+        "evaluating every epoch; writes last.pt, train_log.csv, eval_log.csv and curves.png "
+        "into --out. Run under torchrun for several GPUs or nodes.",
+    )
     t.add_argument("--model", choices=tuple(MODELS), default="sspn", help="default sspn")
-    t.add_argument("--train", nargs="+", required=True, help="training data: NYU folder(s) or .h5 files; KITTI or folder root")
+    t.add_argument(
+        "--train", nargs="+", required=True, help="training data: NYU folder(s) or .h5 files; KITTI or folder root"
+    )
     t.add_argument("--val", nargs="+", default=None, help="evaluation data (same forms), evaluated after every epoch")
     t.add_argument("--out", required=True, help="run folder (checkpoints, logs, plot)")
     t.add_argument("--epochs", type=int, default=30, help="default 30")
@@ -75,10 +98,15 @@ def add_training_commands(sub) -> None:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _data_options(t, training=True)
 
-    e = sub.add_parser("eval", help="the paper's table (RMSE, REL, δ1.02/1.05/1.10) for a checkpoint",
-                       description="Evaluates a trained checkpoint with keypoint or random sparse depth.")
+    e = sub.add_parser(
+        "eval",
+        help="the paper's table (RMSE, REL, δ1.02/1.05/1.10) for a checkpoint",
+        description="Evaluates a trained checkpoint with keypoint or random sparse depth.",
+    )
     e.add_argument("--checkpoint", required=True, help="a last.pt written by sspn-ops train")
-    e.add_argument("--root", nargs="+", required=True, help="evaluation data: NYU folder(s) or .h5 files; KITTI or folder root")
+    e.add_argument(
+        "--root", nargs="+", required=True, help="evaluation data: NYU folder(s) or .h5 files; KITTI or folder root"
+    )
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     _data_options(e, training=False)
 
@@ -123,13 +151,32 @@ def run_training_command(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from ..training.loop import TrainConfig, train
 
-    cfg = TrainConfig(out=args.out, model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      lr_decay=args.lr_decay, amp=args.amp, max_depth=args.max_depth or MAX_DEPTH[args.data],
-                      backend=args.backend, device=args.device, seed=args.seed, workers=args.workers,
-                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every, log=args.log,
-                      plot=not args.no_plot, progress=not args.quiet,
-                      extra={"data": args.data, "sampling": args.sampling, "points": args.points,
-                             "crop": args.crop, "size": args.size})
+    cfg = TrainConfig(
+        out=args.out,
+        model=args.model,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_decay=args.lr_decay,
+        amp=args.amp,
+        max_depth=args.max_depth or MAX_DEPTH[args.data],
+        backend=args.backend,
+        device=args.device,
+        seed=args.seed,
+        workers=args.workers,
+        max_steps=args.max_steps,
+        checkpoint_every=args.checkpoint_every,
+        log=args.log,
+        plot=not args.no_plot,
+        progress=not args.quiet,
+        extra={
+            "data": args.data,
+            "sampling": args.sampling,
+            "points": args.points,
+            "crop": args.crop,
+            "size": args.size,
+        },
+    )
     cfg.check()
     train_set = _dataset(args, args.train, training=True)
     val_set = _dataset(args, args.val, training=False) if args.val else None

@@ -8,6 +8,7 @@
 - ``sspn_ops.compat.nlspn``: NLSPN's propagation module (``NLSPNPropagation``, checkpoint
   compatible) and CompletionFormer's flavour, on ``deformable_propagate``.
 """
+
 from . import bpnet, cspn, nlspn, penet
 
 __all__ = ["bpnet", "cspn", "nlspn", "penet"]

@@ -1,5 +1,6 @@
 """BP-Net-style propagation kernels: k*k-1 weights per pixel normalised by their abs-sum plus
 1e-6 at the target, centre derived, kernels 3/5/7."""
+
 from __future__ import annotations
 
 from typing import Optional
@@ -17,10 +18,26 @@ def bpnet_affinity(raw: Tensor) -> Tensor:
     return normalize_affinity(raw, "abs", eps=EPS)
 
 
-def bpnet_propagate(x: Tensor, raw: Tensor, *, iterations: int, sparse: Optional[Tensor] = None,
-                    mask: Optional[Tensor] = None, dilation: int = 1, backend: Optional[str] = None) -> Tensor:
+def bpnet_propagate(
+    x: Tensor,
+    raw: Tensor,
+    *,
+    iterations: int,
+    sparse: Optional[Tensor] = None,
+    mask: Optional[Tensor] = None,
+    dilation: int = 1,
+    backend: Optional[str] = None,
+) -> Tensor:
     """`iterations` steps with BP-Net's normalisation, centre on the current state, sparse
     blended after each step."""
     k = int(round((raw.shape[1] + 1) ** 0.5))
-    return dilated_propagate(x, bpnet_affinity(raw), kernel_size=k, dilation=dilation, iterations=iterations,
-                             sparse=sparse, sparse_weight=mask, backend=backend)
+    return dilated_propagate(
+        x,
+        bpnet_affinity(raw),
+        kernel_size=k,
+        dilation=dilation,
+        iterations=iterations,
+        sparse=sparse,
+        sparse_weight=mask,
+        backend=backend,
+    )

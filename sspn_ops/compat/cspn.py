@@ -6,6 +6,7 @@ its neighbour at offset off_j. The weights are normalised at the *target* pixel 
 the absolute values it receives, and the centre term is (1 - that sum of weights) times h0.
 Sparse depth replaces the estimate after every step; 24 steps; zero padding.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -40,10 +41,18 @@ def normalize_at_target(gathered: Tensor) -> Tensor:
     return gathered / gathered.abs().sum(1, keepdim=True)
 
 
-def cspn_propagate(guidance: Tensor, h0: Tensor, sparse: Optional[Tensor] = None, mask: Optional[Tensor] = None, *,
-                   iterations: int = 24, backend: Optional[str] = None) -> Tensor:
+def cspn_propagate(
+    guidance: Tensor,
+    h0: Tensor,
+    sparse: Optional[Tensor] = None,
+    mask: Optional[Tensor] = None,
+    *,
+    iterations: int = 24,
+    backend: Optional[str] = None,
+) -> Tensor:
     """CSPN from scatter-form guidance (B,8,H,W): `iterations` steps from h0 (B,1,H,W), centre
     (1 - sum) * h0, sparse replaced where ``mask`` is 1 after every step."""
     weights = normalize_at_target(scatter_to_gather(guidance))
-    return dilated_propagate(h0, weights, iterations=iterations, center="initial", sparse=sparse, sparse_weight=mask,
-                             backend=backend)
+    return dilated_propagate(
+        h0, weights, iterations=iterations, center="initial", sparse=sparse, sparse_weight=mask, backend=backend
+    )

@@ -18,6 +18,7 @@ alone. ``completionformer()`` gives CompletionFormer's flavour: ``tanh(a / 100)`
 preserve_input. Propagation runs through :func:`sspn_ops.deformable_propagate` (fused on the
 CPU, the reference elsewhere for now).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -25,8 +26,8 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
-from ..spec.contract import check_choice, check_int, check_kernel_size
 from ..ops.deformable import deformable_propagate
+from ..spec.contract import check_choice, check_int, check_kernel_size
 from ..spec.reference import bilinear_zero
 
 AFFINITIES = ("AS", "ASS", "TC", "TGASS")
@@ -40,10 +41,23 @@ class NLSPNPropagation(nn.Module):
     preserve_input; legacy. conf_mode: "upstream" (NLSPN's behaviour) or "corrected".
     """
 
-    def __init__(self, ch_g: int, ch_f: int = 1, k_g: int = 3, k_f: int = 3, *, prop_time: int = 18,
-                 affinity: str = "TGASS", affinity_gamma: float = 0.5, conf_prop: bool = True,
-                 preserve_input: bool = True, legacy: bool = False, conf_mode: str = "upstream",
-                 tanh_divisor: float = 1.0, backend: Optional[str] = None):
+    def __init__(
+        self,
+        ch_g: int,
+        ch_f: int = 1,
+        k_g: int = 3,
+        k_f: int = 3,
+        *,
+        prop_time: int = 18,
+        affinity: str = "TGASS",
+        affinity_gamma: float = 0.5,
+        conf_prop: bool = True,
+        preserve_input: bool = True,
+        legacy: bool = False,
+        conf_mode: str = "upstream",
+        tanh_divisor: float = 1.0,
+        backend: Optional[str] = None,
+    ):
         super().__init__()
         check_kernel_size(k_g)
         check_kernel_size(k_f)
@@ -56,7 +70,9 @@ class NLSPNPropagation(nn.Module):
         self.backend, self.tanh_divisor = backend, tanh_divisor
         self.num = k_f * k_f - 1
         self.idx_ref = self.num // 2
-        self.conv_offset_aff = nn.Conv2d(ch_g, 3 * self.num, kernel_size=k_g, stride=1, padding=(k_g - 1) // 2, bias=True)
+        self.conv_offset_aff = nn.Conv2d(
+            ch_g, 3 * self.num, kernel_size=k_g, stride=1, padding=(k_g - 1) // 2, bias=True
+        )
         self.conv_offset_aff.weight.data.zero_()
         self.conv_offset_aff.bias.data.zero_()
         if affinity == "TC":
@@ -112,8 +128,14 @@ class NLSPNPropagation(nn.Module):
         parts.insert(self.idx_ref, ref)
         return offset, torch.cat(parts, dim=1)
 
-    def forward(self, feat_init: Tensor, guidance: Tensor, confidence: Optional[Tensor] = None,
-                feat_fix: Optional[Tensor] = None, rgb: Optional[Tensor] = None):
+    def forward(
+        self,
+        feat_init: Tensor,
+        guidance: Tensor,
+        confidence: Optional[Tensor] = None,
+        feat_fix: Optional[Tensor] = None,
+        rgb: Optional[Tensor] = None,
+    ):
         """Returns (y, list_feat, offset, aff, aff_const) as NLSPN does."""
         if self.conf_prop and confidence is None:
             raise ValueError("confidence is required when conf_prop=True")
@@ -121,21 +143,33 @@ class NLSPNPropagation(nn.Module):
         mask = None
         if self.preserve_input:
             if feat_fix is None or feat_fix.shape != feat_init.shape:
-                raise ValueError(f"feat_fix must have feat_init's shape {tuple(feat_init.shape)} when preserve_input=True, "
-                                 f"got {None if feat_fix is None else tuple(feat_fix.shape)}")
+                raise ValueError(
+                    f"feat_fix must have feat_init's shape {tuple(feat_init.shape)} when preserve_input=True, "
+                    f"got {None if feat_fix is None else tuple(feat_fix.shape)}"
+                )
             mask = ((feat_fix > 0.0).sum(1, keepdim=True) > 0).to(feat_fix.dtype).detach()
         feat = feat_init
         steps = []
         for _ in range(self.prop_time):
-            feat = deformable_propagate(feat, aff, offset, kernel_size=self.k_f, iterations=1,
-                                        sparse=feat_fix if mask is not None else None, sparse_weight=mask,
-                                        inject="before", backend=self.backend)
+            feat = deformable_propagate(
+                feat,
+                aff,
+                offset,
+                kernel_size=self.k_f,
+                iterations=1,
+                sparse=feat_fix if mask is not None else None,
+                sparse_weight=mask,
+                inject="before",
+                backend=self.backend,
+            )
             steps.append(feat)
         return feat, steps, offset, aff, self.aff_scale_const.data
 
 
-def completionformer(ch_g: int, ch_f: int = 1, k_g: int = 3, k_f: int = 3, *, prop_time: int = 6,
-                     preserve_input: bool = False, **kwargs) -> NLSPNPropagation:
+def completionformer(
+    ch_g: int, ch_f: int = 1, k_g: int = 3, k_f: int = 3, *, prop_time: int = 6, preserve_input: bool = False, **kwargs
+) -> NLSPNPropagation:
     """CompletionFormer's flavour of NLSPN propagation: ``tanh(a / 100)``, 6 steps, no preserve_input."""
-    return NLSPNPropagation(ch_g, ch_f, k_g, k_f, prop_time=prop_time, preserve_input=preserve_input,
-                            tanh_divisor=100.0, **kwargs)
+    return NLSPNPropagation(
+        ch_g, ch_f, k_g, k_f, prop_time=prop_time, preserve_input=preserve_input, tanh_divisor=100.0, **kwargs
+    )

@@ -11,6 +11,7 @@ a *source* pixel gives to its neighbours into the gather form the step reads.
 A PENet loop ``for i in range(n): h = cspn(kernel, h, h0); h = (1-m)*h + m*s`` started from
 ``h = h0`` is one call of :func:`penet_propagate` (centre on h0, blend after each step).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -19,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..spec.contract import check_int, check_kernel_size
 from ..ops.dilated import dilated_propagate
+from ..spec.contract import check_int, check_kernel_size
 
 
 def _check_same_size(kernel_size: int, dilation: int, padding: int, stride: int) -> None:
@@ -28,8 +29,10 @@ def _check_same_size(kernel_size: int, dilation: int, padding: int, stride: int)
         raise ValueError(f"stride must be 1 (PENet's CSPN keeps the image size), got {stride}")
     want = dilation * (kernel_size - 1) // 2
     if padding != want:
-        raise ValueError(f"padding must be dilation*(kernel_size-1)//2 = {want} for kernel_size={kernel_size}, "
-                         f"dilation={dilation} (the output keeps the input size), got {padding}")
+        raise ValueError(
+            f"padding must be dilation*(kernel_size-1)//2 = {want} for kernel_size={kernel_size}, "
+            f"dilation={dilation} (the output keeps the input size), got {padding}"
+        )
 
 
 class CSPNAccelerate(nn.Module):
@@ -38,7 +41,9 @@ class CSPNAccelerate(nn.Module):
     kernel (B,k*k,H,W) in gather form; input, input0 (B,1,H,W). Returns (B,1,H,W).
     """
 
-    def __init__(self, kernel_size: int, dilation: int = 1, padding: int = 1, stride: int = 1, backend: Optional[str] = None):
+    def __init__(
+        self, kernel_size: int, dilation: int = 1, padding: int = 1, stride: int = 1, backend: Optional[str] = None
+    ):
         super().__init__()
         check_kernel_size(kernel_size)
         check_int("dilation", dilation, 1)
@@ -51,24 +56,44 @@ class CSPNAccelerate(nn.Module):
         # The centre tap reads input0, not input: propagate with the centre weight zeroed, then
         # add kernel_c * input0 (the step is linear in it).
         outer = torch.cat([kernel[:, :c], torch.zeros_like(kernel[:, c : c + 1]), kernel[:, c + 1 :]], dim=1)
-        out = dilated_propagate(input, outer, kernel_size=self.kernel_size, dilation=self.dilation, iterations=1,
-                                backend=self.backend)
+        out = dilated_propagate(
+            input, outer, kernel_size=self.kernel_size, dilation=self.dilation, iterations=1, backend=self.backend
+        )
         return out + kernel[:, c : c + 1] * input0
 
 
-def penet_propagate(kernel: Tensor, h0: Tensor, sparse: Optional[Tensor] = None, mask: Optional[Tensor] = None, *,
-                    iterations: int, dilation: int = 1, backend: Optional[str] = None) -> Tensor:
+def penet_propagate(
+    kernel: Tensor,
+    h0: Tensor,
+    sparse: Optional[Tensor] = None,
+    mask: Optional[Tensor] = None,
+    *,
+    iterations: int,
+    dilation: int = 1,
+    backend: Optional[str] = None,
+) -> Tensor:
     """PENet's whole loop in one fused call: `iterations` steps of :class:`CSPNAccelerate` from
     h0 with input0 = h0, each followed by ``h = (1 - mask) h + mask sparse`` when given.
 
     kernel (B,k*k,H,W) gather form; h0, sparse, mask (B,1,H,W).
     """
     k = int(round(kernel.shape[1] ** 0.5))
-    return dilated_propagate(h0, kernel, kernel_size=k, dilation=dilation, iterations=iterations, center="initial",
-                             sparse=sparse, sparse_weight=mask, backend=backend)
+    return dilated_propagate(
+        h0,
+        kernel,
+        kernel_size=k,
+        dilation=dilation,
+        iterations=iterations,
+        center="initial",
+        sparse=sparse,
+        sparse_weight=mask,
+        backend=backend,
+    )
 
 
-def convbn(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1) -> nn.Sequential:
+def convbn(
+    in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1
+) -> nn.Sequential:
     """PENet's convbn: a bias-free convolution and a BatchNorm (parameter names ``0.*``, ``1.*``)."""
     return nn.Sequential(
         nn.Conv2d(in_channels, out_channels, kernel_size=kernel_size, stride=stride, padding=padding, bias=False),

@@ -22,6 +22,7 @@ The method (docs/completion.md has the measurements behind every default):
 
 Pixels that no sample reaches (possible with few levels) get the median sparse depth.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -83,8 +84,9 @@ def rgb_to_lab(rgb: ArrayLike) -> Tensor:
     return torch.from_numpy(lab).permute(2, 0, 1)[None].contiguous()
 
 
-def lab_affinity(lab: Tensor, *, dilation: int = 1, sigma: float = DEFAULT_SIGMA,
-                 self_weight: float = DEFAULT_SELF_WEIGHT) -> Tensor:
+def lab_affinity(
+    lab: Tensor, *, dilation: int = 1, sigma: float = DEFAULT_SIGMA, self_weight: float = DEFAULT_SELF_WEIGHT
+) -> Tensor:
     """Edge-aware gather-form affinities (B,8,H,W) from an L*a*b* image (B,3,H,W).
 
     ``a_n(i) = w_n(i) / (Σ_m w_m(i) + self_weight)`` with
@@ -101,15 +103,15 @@ def lab_affinity(lab: Tensor, *, dilation: int = 1, sigma: float = DEFAULT_SIGMA
     padded = F.pad(lab, (d, d, d, d), mode="replicate")
     weights = []
     for dy, dx in _OFFSETS:
-        nb = padded[:, :, d + dy * d: d + dy * d + H, d + dx * d: d + dx * d + W]
-        weights.append(torch.exp(((lab - nb) ** 2).sum(1) * (-0.5 / sigma ** 2)))
+        nb = padded[:, :, d + dy * d : d + dy * d + H, d + dx * d : d + dx * d + W]
+        weights.append(torch.exp(((lab - nb) ** 2).sum(1) * (-0.5 / sigma**2)))
     w = torch.stack(weights, 1)
     return w / (w.sum(1, keepdim=True) + self_weight)
 
 
 def level_sizes(height: int, width: int, levels: int) -> list[tuple[int, int]]:
     """Sizes of the pyramid, coarse to fine: level s of ``levels`` is ceil(H / 2^(levels-1-s))."""
-    return [(-(-height // 2 ** k), -(-width // 2 ** k)) for k in range(levels - 1, -1, -1)]
+    return [(-(-height // 2**k), -(-width // 2**k)) for k in range(levels - 1, -1, -1)]
 
 
 def _per_level(name: str, value: IntOrList, levels: int, minimum: int) -> list[int]:
@@ -141,8 +143,9 @@ def _prepare(rgb: ArrayLike, sparse: ArrayLike, mask: Optional[ArrayLike]) -> tu
             raise ValueError(f"mask has shape {tuple(m.shape)} but sparse has {tuple(sp.shape)}; they must match")
         m = torch.where(torch.isfinite(sp) & (sp > 0), m.clamp(0, 1), torch.zeros_like(m))
     if not bool((m > 0).any()):
-        raise ValueError("sparse has no valid sample (no pixel with depth > 0 inside mask); "
-                         "need at least one point to complete from")
+        raise ValueError(
+            "sparse has no valid sample (no pixel with depth > 0 inside mask); need at least one point to complete from"
+        )
     return img, torch.where(m > 0, sp, torch.zeros_like(sp)), m
 
 
@@ -177,7 +180,11 @@ def complete_depth_detailed(
     its = _per_level("iterations", iterations, levels, 0)
     dil = _per_level("dilations", dilations, levels, 1)
     H, W = sp.shape
-    dev = torch.device(device) if device is not None else (sparse.device if isinstance(sparse, Tensor) else torch.device("cpu"))
+    dev = (
+        torch.device(device)
+        if device is not None
+        else (sparse.device if isinstance(sparse, Tensor) else torch.device("cpu"))
+    )
     if isinstance(sparse_confidence, (int, float)):
         if not 0 < sparse_confidence <= 1:
             raise ValueError(f"sparse_confidence must be in (0, 1], got {sparse_confidence!r}")
@@ -185,7 +192,9 @@ def complete_depth_detailed(
     else:
         c = torch.as_tensor(_to_numpy("sparse_confidence", sparse_confidence)).to(torch.float32)
         if tuple(c.shape) != (H, W):
-            raise ValueError(f"sparse_confidence must be a number or an (H,W) map of shape {(H, W)}, got shape {tuple(c.shape)}")
+            raise ValueError(
+                f"sparse_confidence must be a number or an (H,W) map of shape {(H, W)}, got shape {tuple(c.shape)}"
+            )
         conf = m * c.clamp(0, 1)
 
     lab = rgb_to_lab(img).to(dev)
@@ -198,8 +207,14 @@ def complete_depth_detailed(
     state_sparse = torch.cat([sp, torch.ones_like(sp)], 1) * (m > 0)  # (1,2,H,W): depth·mass, mass
     initial, _ = pool_sparse(state_sparse, m, sizes[0])
     out = coarse_to_fine_propagate(
-        initial, affinities, sparse=state_sparse, sparse_weight=conf, iterations=its, dilations=dil,
-        padding="replicate", backend=backend,
+        initial,
+        affinities,
+        sparse=state_sparse,
+        sparse_weight=conf,
+        iterations=its,
+        dilations=dil,
+        padding="replicate",
+        backend=backend,
     )
     mass = out[0, 1]
     reached = mass > 1e-6
@@ -248,6 +263,15 @@ def complete_depth(
         ValueError: mismatched sizes, no valid sample, bad schedule parameters.
     """
     return complete_depth_detailed(
-        rgb, sparse, mask, levels=levels, iterations=iterations, dilations=dilations, sigma=sigma,
-        self_weight=self_weight, sparse_confidence=sparse_confidence, backend=backend, device=device,
+        rgb,
+        sparse,
+        mask,
+        levels=levels,
+        iterations=iterations,
+        dilations=dilations,
+        sigma=sigma,
+        self_weight=self_weight,
+        sparse_confidence=sparse_confidence,
+        backend=backend,
+        device=device,
     ).depth

@@ -8,6 +8,7 @@ are textureless (back and right walls, ceiling, a smooth ball), which leaves the
 regions of real keypoint input. Lambertian shading from one point light gives the
 textureless surfaces smooth gradients and the edges between surfaces contrast.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -76,7 +77,7 @@ def room_scene(height: int = 480, width: int = 640, *, seed: int = 0) -> tuple[n
         take(np.where(hit, enter, np.inf), n_box, 6)
         # Ball.
         c, r = np.array(BALL["center"]), BALL["radius"]
-        a = (dirs ** 2).sum(-1)
+        a = (dirs**2).sum(-1)
         b = -2 * (dirs @ c)
         disc = b * b - 4 * a * (c @ c - r * r)
         tb = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
@@ -93,7 +94,9 @@ def room_scene(height: int = 480, width: int = 640, *, seed: int = 0) -> tuple[n
     m = surface == 0
     row = np.floor(y[m] / 0.1)
     col = np.floor(z[m] / 0.25 + 0.5 * (row % 2))
-    mortar = (np.abs(y[m] / 0.1 - np.rint(y[m] / 0.1)) < 0.08) | (np.abs(z[m] / 0.25 + 0.5 * (row % 2) - np.rint(z[m] / 0.25 + 0.5 * (row % 2))) < 0.03)
+    mortar = (np.abs(y[m] / 0.1 - np.rint(y[m] / 0.1)) < 0.08) | (
+        np.abs(z[m] / 0.25 + 0.5 * (row % 2) - np.rint(z[m] / 0.25 + 0.5 * (row % 2))) < 0.03
+    )
     tint = _noise(rng, row, col, 1.0)
     albedo[m] = np.where(mortar[:, None], 0.85, np.array(colours[0]) * (0.7 + 0.5 * tint[:, None]))
     # Floor (y = hi, id 3): 0.5 m checker of two woods with grain noise.

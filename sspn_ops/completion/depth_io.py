@@ -9,6 +9,7 @@
 
 Errors name the file and say what was expected. OpenCV is imported here, lazily.
 """
+
 from __future__ import annotations
 
 import os
@@ -50,8 +51,10 @@ def parse_depth_scale(value: Union[str, float, None]) -> Optional[float]:
         try:
             value = float(key)
         except ValueError:
-            raise ValueError(f"depth scale must be a positive number of units per metre or one of "
-                             f"{', '.join(DEPTH_SCALES)}, got {value!r}") from None
+            raise ValueError(
+                f"depth scale must be a positive number of units per metre or one of "
+                f"{', '.join(DEPTH_SCALES)}, got {value!r}"
+            ) from None
     if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
         raise ValueError(f"depth scale must be a positive number of units per metre, got {value!r}")
     return float(value)
@@ -123,7 +126,9 @@ def _load_npy(name: str, p: Path) -> np.ndarray:
         raise ValueError(f"{name} file {str(p)!r} is not a readable .npy array: {exc}") from None
 
 
-def points_to_sparse(points: np.ndarray, shape: tuple[int, int], *, name: str = "sparse") -> tuple[np.ndarray, np.ndarray]:
+def points_to_sparse(
+    points: np.ndarray, shape: tuple[int, int], *, name: str = "sparse"
+) -> tuple[np.ndarray, np.ndarray]:
     """(N,3) x, y, depth (column, row, metres) -> (H,W) sparse depth and mask (float32).
 
     Coordinates are rounded to the nearest pixel; points outside the image are an error;
@@ -136,8 +141,10 @@ def points_to_sparse(points: np.ndarray, shape: tuple[int, int], *, name: str = 
     xy = np.rint(pts[:, :2])
     bad = ~np.isfinite(xy).all(1) | (xy[:, 0] < 0) | (xy[:, 0] >= W) | (xy[:, 1] < 0) | (xy[:, 1] >= H)
     if bad.any():
-        raise ValueError(f"{name} has {int(bad.sum())} points outside the {W}x{H} image "
-                         f"(x in 0..{W - 1}, y in 0..{H - 1}), e.g. {pts[bad][0].tolist()}")
+        raise ValueError(
+            f"{name} has {int(bad.sum())} points outside the {W}x{H} image "
+            f"(x in 0..{W - 1}, y in 0..{H - 1}), e.g. {pts[bad][0].tolist()}"
+        )
     ok = np.isfinite(pts[:, 2]) & (pts[:, 2] > 0)
     x, y = xy[ok, 0].astype(np.int64), xy[ok, 1].astype(np.int64)
     sparse = np.zeros((H, W), np.float32)
@@ -147,7 +154,9 @@ def points_to_sparse(points: np.ndarray, shape: tuple[int, int], *, name: str = 
     return sparse, mask
 
 
-def read_sparse(path: PathLike, shape: tuple[int, int], scale: Union[str, float, None] = None) -> tuple[np.ndarray, np.ndarray]:
+def read_sparse(
+    path: PathLike, shape: tuple[int, int], scale: Union[str, float, None] = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Reads sparse depth for an image of ``shape`` = (H, W) as ``(sparse, mask)`` (H,W) float32.
 
     ``path`` is a depth image (as :func:`read_depth`, 0 = no sample), a ``.npy`` holding an
@@ -162,13 +171,20 @@ def read_sparse(path: PathLike, shape: tuple[int, int], scale: Union[str, float,
         except ValueError as exc:
             raise ValueError(f"sparse file {str(p)!r} is not a table of 'x y depth' rows: {exc}") from None
         sparse, mask = points_to_sparse(pts, shape, name=f"sparse file {str(p)!r}")
-    elif suffix in NPY_SUFFIXES and (arr := _load_npy("sparse", p)).ndim == 2 and arr.shape[1] == 3 and arr.shape != tuple(shape):
+    elif (
+        suffix in NPY_SUFFIXES
+        and (arr := _load_npy("sparse", p)).ndim == 2
+        and arr.shape[1] == 3
+        and arr.shape != tuple(shape)
+    ):
         sparse, mask = points_to_sparse(arr, shape, name=f"sparse file {str(p)!r}")
     else:
         sparse = read_depth(p, scale)
         if sparse.shape != tuple(shape):
-            raise ValueError(f"sparse file {str(p)!r} is {sparse.shape[1]}x{sparse.shape[0]} (WxH) but the image is "
-                             f"{shape[1]}x{shape[0]}; they must match (or give an (N,3) x, y, depth array)")
+            raise ValueError(
+                f"sparse file {str(p)!r} is {sparse.shape[1]}x{sparse.shape[0]} (WxH) but the image is "
+                f"{shape[1]}x{shape[0]}; they must match (or give an (N,3) x, y, depth array)"
+            )
         mask = (sparse > 0).astype(np.float32)
     if not mask.any():
         raise ValueError(f"sparse file {str(p)!r} has no valid sample (every depth is 0, negative or not finite)")

@@ -3,6 +3,7 @@
 matplotlib (Agg, no display needed) is imported inside the functions that draw, so importing
 this module costs nothing; the preview uses OpenCV's colour map only.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -38,8 +39,16 @@ def depth_preview(depth: np.ndarray, *, vmin: Optional[float] = None, vmax: Opti
     return out
 
 
-def comparison_figure(path: PathLike, rgb: np.ndarray, points: np.ndarray, gt: np.ndarray,
-                      results: Sequence[tuple[str, np.ndarray, dict]], *, title: str = "", dpi: int = 80) -> Path:
+def comparison_figure(
+    path: PathLike,
+    rgb: np.ndarray,
+    points: np.ndarray,
+    gt: np.ndarray,
+    results: Sequence[tuple[str, np.ndarray, dict]],
+    *,
+    title: str = "",
+    dpi: int = 80,
+) -> Path:
     """Saves a 2-row figure: the ground truth and one depth per result on the top row (one
     colour scale, the ground truth's 2..98th percentile), the RGB image with the keypoints and
     each result's |error| against the ground truth on the bottom row (one error scale).
@@ -53,7 +62,9 @@ def comparison_figure(path: PathLike, rgb: np.ndarray, points: np.ndarray, gt: n
     emax = float(np.nanpercentile(np.concatenate([e[valid] for e in errors]), 98)) or 1.0
     H, W = gt.shape
     cols = 1 + len(results)
-    fig, axes = plt.subplots(2, cols, figsize=(3.3 * cols + 0.8, 2 * 3.3 * H / W + 1.0), squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(
+        2, cols, figsize=(3.3 * cols + 0.8, 2 * 3.3 * H / W + 1.0), squeeze=False, constrained_layout=True
+    )
     for ax in axes.flat:
         ax.set_axis_off()
     depth_im = axes[0, 0].imshow(np.where(valid, gt, np.nan), cmap="turbo", vmin=lo, vmax=hi)
@@ -88,7 +99,11 @@ def receptive_field_figure(path: PathLike, fields: Sequence, *, ratio: float, dp
         ax.set_title(f"{f.name}\nreached {f.area} px, widest {f.extent} px", fontsize=9)
         ax.set_axis_off()
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="log10 response")
-    fig.suptitle(f"impulse response on a {fields[0].response.shape[1]}x{fields[0].response.shape[0]} image: area ratio {ratio:.0f}x", fontsize=10)
+    fig.suptitle(
+        f"impulse response on a {fields[0].response.shape[1]}x{fields[0].response.shape[0]} image: "
+        f"area ratio {ratio:.0f}x",
+        fontsize=10,
+    )
     out = Path(path)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)

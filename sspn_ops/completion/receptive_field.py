@@ -9,6 +9,7 @@ underflows); we report its area in pixels, its extent (the widest row), and the 
 smallest set of pixels that holds 95% of the response (the effective field, which does not
 count the far, faint tail).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -55,8 +56,9 @@ def cspn_field(size: int = 1024, iterations: int = 24, backend: Optional[str] = 
     return _measure(f"CSPN {iterations} iterations, dilation 1", out[0, 0])
 
 
-def sspn_field(size: int = 1024, scales: int = 4, iterations: int = 8, coarsest_dilation: int = 2,
-               backend: Optional[str] = None) -> ReceptiveField:
+def sspn_field(
+    size: int = 1024, scales: int = 4, iterations: int = 8, coarsest_dilation: int = 2, backend: Optional[str] = None
+) -> ReceptiveField:
     """The impulse through the SSPN schedule: pooled to the coarsest scale, then coarse to fine."""
     if size % 2 ** (scales - 1):
         raise ValueError(f"size must be a multiple of 2^(scales-1) = {2 ** (scales - 1)}, got {size}")

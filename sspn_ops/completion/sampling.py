@@ -5,6 +5,7 @@ leave textureless regions empty, which is the situation Sparse SPN is built for.
 returned as an (N, 2) int64 array of (x, y) = (column, row) pixel coordinates, strongest first.
 OpenCV is imported only here, lazily, so that the core op needs nothing beyond torch and numpy.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Union
@@ -18,8 +19,9 @@ def _cv2():
     try:
         import cv2
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("keypoint sampling needs OpenCV: pip install opencv-python-headless "
-                          "(or pip install 'sspn_ops[complete]')") from exc
+        raise ImportError(
+            "keypoint sampling needs OpenCV: pip install opencv-python-headless (or pip install 'sspn_ops[complete]')"
+        ) from exc
     return cv2
 
 
@@ -97,8 +99,9 @@ def sift_keypoints(rgb: ArrayLike, max_points: int = 800, *, mask: Optional[Arra
     return _strongest(keypoints, n, gray.shape)
 
 
-def fast_keypoints(rgb: ArrayLike, max_points: int = 800, *, threshold: int = 20,
-                   mask: Optional[ArrayLike] = None) -> np.ndarray:
+def fast_keypoints(
+    rgb: ArrayLike, max_points: int = 800, *, threshold: int = 20, mask: Optional[ArrayLike] = None
+) -> np.ndarray:
     """FAST corners (OpenCV, non-maximum suppression on), strongest first; as :func:`sift_keypoints`.
 
     ``threshold`` is FAST's intensity threshold (0..255 grey levels).
@@ -108,12 +111,15 @@ def fast_keypoints(rgb: ArrayLike, max_points: int = 800, *, threshold: int = 20
         raise ValueError(f"threshold must be an integer in 0..255, got {threshold!r}")
     gray = to_gray_uint8(rgb)
     cv2 = _cv2()
-    keypoints = cv2.FastFeatureDetector_create(threshold=int(threshold), nonmaxSuppression=True).detect(gray, _mask_u8(mask, gray.shape))
+    keypoints = cv2.FastFeatureDetector_create(threshold=int(threshold), nonmaxSuppression=True).detect(
+        gray, _mask_u8(mask, gray.shape)
+    )
     return _strongest(keypoints, n, gray.shape)
 
 
-def uniform_points(shape: tuple[int, int], count: int, *, seed: int = 0,
-                   mask: Optional[ArrayLike] = None) -> np.ndarray:
+def uniform_points(
+    shape: tuple[int, int], count: int, *, seed: int = 0, mask: Optional[ArrayLike] = None
+) -> np.ndarray:
     """``count`` distinct pixels drawn uniformly (without replacement) from an (H,W) image.
 
     With ``mask`` only its nonzero pixels are drawn from (fewer if it has fewer). Returns
@@ -150,8 +156,10 @@ def sparse_from_depth(depth: ArrayLike, points: ArrayLike) -> tuple[np.ndarray, 
     p = p.astype(np.int64)
     outside = (p[:, 0] < 0) | (p[:, 0] >= W) | (p[:, 1] < 0) | (p[:, 1] >= H)
     if outside.any():
-        raise ValueError(f"points must lie inside the {W}x{H} image (x < {W}, y < {H}); "
-                         f"got {int(outside.sum())} outside, e.g. {p[outside][0].tolist()}")
+        raise ValueError(
+            f"points must lie inside the {W}x{H} image (x < {W}, y < {H}); "
+            f"got {int(outside.sum())} outside, e.g. {p[outside][0].tolist()}"
+        )
     sparse = np.zeros((H, W), np.float32)
     mask = np.zeros((H, W), np.float32)
     v = d[p[:, 1], p[:, 0]].astype(np.float32)

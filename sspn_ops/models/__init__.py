@@ -8,6 +8,7 @@ Every model takes rgb (B,3,H,W) in [0, 1], sparse depth (B,1,H,W) in metres and 
 (B,1,H,W), optionally normals, and returns a dict with ``depth`` (the finest prediction),
 ``scales`` (predictions coarse to fine, for the multi-scale loss) and ``initial``.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -39,5 +40,16 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-__all__ = ["CSPN", "MODELS", "NLSPN", "PAPER_PARAMETERS_M", "ResNet34Encoder", "SSPN", "UNet", "build_model",
-           "count_parameters", "fold_batchnorm", "load_torchvision_resnet34"]
+__all__ = [
+    "CSPN",
+    "MODELS",
+    "NLSPN",
+    "PAPER_PARAMETERS_M",
+    "ResNet34Encoder",
+    "SSPN",
+    "UNet",
+    "build_model",
+    "count_parameters",
+    "fold_batchnorm",
+    "load_torchvision_resnet34",
+]

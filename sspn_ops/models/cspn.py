@@ -5,6 +5,7 @@ channels; :func:`sspn_ops.compat.cspn.cspn_propagate` runs CSPN's 24 steps of a 
 full resolution (weights normalised at the target pixel, centre ``(1 - Σ)·h0``, sparse depth
 replacing the estimate after every step).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -23,8 +24,9 @@ class CSPN(nn.Module):
     Returns ``{"depth": (B,1,H,W), "scales": [depth], "initial": (B,1,H,W)}``.
     """
 
-    def __init__(self, *, normals: bool = False, max_depth: float = 10.0, iterations: int = 24,
-                 backend: Optional[str] = None):
+    def __init__(
+        self, *, normals: bool = False, max_depth: float = 10.0, iterations: int = 24, backend: Optional[str] = None
+    ):
         super().__init__()
         check_int("iterations", iterations, 0)
         self.backbone = UNet(normals=normals, max_depth=max_depth)
@@ -37,6 +39,12 @@ class CSPN(nn.Module):
         out = self.head(feats[1])
         initial = out[:, :1] * self.backbone.max_depth
         with torch.autocast(rgb.device.type, enabled=False):
-            depth = cspn_propagate(out[:, 1:].float(), initial.float(), (sparse * mask).float(), mask.float(),
-                                   iterations=self.iterations, backend=self.backend)
+            depth = cspn_propagate(
+                out[:, 1:].float(),
+                initial.float(),
+                (sparse * mask).float(),
+                mask.float(),
+                iterations=self.iterations,
+                backend=self.backend,
+            )
         return {"depth": depth, "scales": [depth], "initial": initial}

@@ -4,6 +4,7 @@ In eval mode a BatchNorm2d is an affine map per channel, so it can be merged int
 and bias of the convolution that feeds it; the model then skips one full read and write of
 every normalised feature map (46 of them in the U-Net, the largest at full resolution).
 """
+
 from __future__ import annotations
 
 import copy
@@ -20,8 +21,12 @@ _CONV_THEN_BN = (BasicBlock, ResNet34Encoder)
 
 def _fold_pair(parent: nn.Module, conv_name: str, bn_name: str) -> None:
     conv, bn = getattr(parent, conv_name), getattr(parent, bn_name)
-    if (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats
-            and conv.out_channels == bn.num_features):
+    if (
+        isinstance(conv, nn.Conv2d)
+        and isinstance(bn, nn.BatchNorm2d)
+        and bn.track_running_stats
+        and conv.out_channels == bn.num_features
+    ):
         setattr(parent, conv_name, fuse_conv_bn_eval(conv, bn))
         setattr(parent, bn_name, nn.Identity())
 

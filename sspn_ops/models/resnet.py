@@ -7,6 +7,7 @@ out. :func:`load_torchvision_resnet34` loads an ImageNet state dict into it; the
 convolution takes RGB + sparse depth (+ normals), so its RGB slice gets the ImageNet weights
 and the extra input channels start at zero.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -103,7 +104,9 @@ def load_torchvision_resnet34(encoder: ResNet34Encoder, state_dict: Mapping[str,
             raise KeyError(f"state_dict has {name!r}, which is not a torchvision resnet34 encoder parameter")
         if name == "conv1.weight" and value.shape[1] != own[name].shape[1]:
             if value.shape[1] > own[name].shape[1]:
-                raise ValueError(f"conv1.weight has {value.shape[1]} input channels, the encoder only {own[name].shape[1]}")
+                raise ValueError(
+                    f"conv1.weight has {value.shape[1]} input channels, the encoder only {own[name].shape[1]}"
+                )
             w = torch.zeros_like(own[name])
             w[:, : value.shape[1]] = value
             value = w

@@ -5,6 +5,7 @@ The decoder predicts the initial depth at 1/8 resolution and, at each of the 4 s
 pooled to each scale by averaging its valid samples, is injected at every scale, and
 :func:`sspn_ops.coarse_to_fine_propagate` runs 8 iterations per scale with dilations 2, 3, 4, 5.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence
@@ -13,8 +14,8 @@ import torch
 from torch import Tensor, nn
 
 from ..ops.affinity import normalize_affinity
-from ..spec.contract import check_int
 from ..ops.schedule import coarse_to_fine_propagate, default_dilations
+from ..spec.contract import check_int
 from .unet import UNet, head
 
 SSPN_STRIDES = (8, 4, 2, 1)
@@ -35,8 +36,15 @@ class SSPN(nn.Module):
     "scales": [(B,1,h_s,w_s), ...] coarse to fine, "initial": (B,1,H/8,W/8)}``.
     """
 
-    def __init__(self, *, normals: bool = False, max_depth: float = 10.0, iterations: int = 8,
-                 dilations: Optional[Sequence[int]] = None, backend: Optional[str] = None):
+    def __init__(
+        self,
+        *,
+        normals: bool = False,
+        max_depth: float = 10.0,
+        iterations: int = 8,
+        dilations: Optional[Sequence[int]] = None,
+        backend: Optional[str] = None,
+    ):
         super().__init__()
         check_int("iterations", iterations, 0)
         self.backbone = UNet(normals=normals, max_depth=max_depth)
@@ -60,7 +68,14 @@ class SSPN(nn.Module):
         # Propagation in float32 under autocast: 32 chained steps amplify half-precision error.
         with torch.autocast(rgb.device.type, enabled=False):
             scales = coarse_to_fine_propagate(
-                initial.float(), [a.float() for a in affinities], confidences=[c.float() for c in confidences],
-                sparse=(sparse * mask).float(), sparse_weight=mask.float(), iterations=self.iterations,
-                dilations=self.dilations, backend=self.backend, return_all=True)
+                initial.float(),
+                [a.float() for a in affinities],
+                confidences=[c.float() for c in confidences],
+                sparse=(sparse * mask).float(),
+                sparse_weight=mask.float(),
+                iterations=self.iterations,
+                dilations=self.dilations,
+                backend=self.backend,
+                return_all=True,
+            )
         return {"depth": scales[-1], "scales": scales, "initial": initial}

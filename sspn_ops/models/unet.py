@@ -5,6 +5,7 @@ normals). Decoder: from stride 32 up to full resolution, at each scale a bilinea
 the skip's size, concatenation with the skip (the encoder feature of that stride; the network
 input at full resolution) and two 3x3 convolutions with batch norm and ReLU.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence
@@ -63,13 +64,17 @@ class UNet(nn.Module):
     (B,C_s,ceil(H/s),ceil(W/s)) for s in 16, 8, 4, 2, 1.
     """
 
-    def __init__(self, *, normals: bool = False, max_depth: float = 10.0,
-                 decoder_channels: Sequence[int] = DECODER_CHANNELS):
+    def __init__(
+        self, *, normals: bool = False, max_depth: float = 10.0, decoder_channels: Sequence[int] = DECODER_CHANNELS
+    ):
         super().__init__()
         if not (isinstance(max_depth, (int, float)) and max_depth > 0):
             raise ValueError(f"max_depth must be a positive number of metres, got {max_depth!r}")
         if len(decoder_channels) != len(DECODER_STRIDES):
-            raise ValueError(f"decoder_channels must have {len(DECODER_STRIDES)} entries (strides 16..1), got {list(decoder_channels)}")
+            raise ValueError(
+                f"decoder_channels must have {len(DECODER_STRIDES)} entries (strides 16..1), "
+                f"got {list(decoder_channels)}"
+            )
         for c in decoder_channels:
             check_int("decoder_channels", c, 1)
         self.use_normals = bool(normals)
@@ -94,10 +99,14 @@ class UNet(nn.Module):
         if rgb.dim() != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb must be (B,3,H,W), got shape {tuple(rgb.shape)}")
         if sparse.shape != (rgb.shape[0], 1, *rgb.shape[2:]):
-            raise ValueError(f"sparse must be (B,1,H,W) = {(rgb.shape[0], 1, *rgb.shape[2:])}, got {tuple(sparse.shape)}")
+            raise ValueError(
+                f"sparse must be (B,1,H,W) = {(rgb.shape[0], 1, *rgb.shape[2:])}, got {tuple(sparse.shape)}"
+            )
         if self.use_normals and (normals is None or normals.shape != rgb.shape):
-            raise ValueError(f"this model was built with normals=True: normals must be (B,3,H,W) = {tuple(rgb.shape)}, "
-                             f"got {None if normals is None else tuple(normals.shape)}")
+            raise ValueError(
+                f"this model was built with normals=True: normals must be (B,3,H,W) = {tuple(rgb.shape)}, "
+                f"got {None if normals is None else tuple(normals.shape)}"
+            )
         if not self.use_normals and normals is not None:
             raise ValueError("normals given, but the model was built with normals=False")
         parts = [(rgb - self.mean) / self.std, sparse / self.max_depth]

@@ -1,4 +1,5 @@
 """Turning raw network outputs into affinities (kept out of the op on purpose)."""
+
 from __future__ import annotations
 
 from typing import Optional, Union

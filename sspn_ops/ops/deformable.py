@@ -3,6 +3,7 @@
 Backends: ``cpu`` (csrc/deformable/deformable.cpp), ``warp`` (deformable_warp.py: CUDA, and Warp's CPU
 device for tests) and ``reference``.
 """
+
 from __future__ import annotations
 
 from typing import Optional

@@ -1,4 +1,5 @@
 """The public ``dilated_propagate``: check the arguments, choose a backend, run it."""
+
 from __future__ import annotations
 
 from typing import Optional

@@ -4,6 +4,7 @@ Paper defaults: 4 scales (1/8, 1/4, 1/2, 1), 8 iterations per scale, dilation 2 
 scale and +1 per finer scale, bilinear upsampling between scales, sparse depth re-injected at
 every scale.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence, Union
@@ -53,7 +54,7 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
         sums = flat.new_zeros(B, C + 2, h * w).scatter_add(2, cell.expand_as(flat), flat).reshape(B, C + 2, h, w)
     count = sums[:, :1]
     safe = torch.where(count > 0, count, torch.ones_like(count))
-    return (sums[:, 1:1 + C] / safe).to(sparse.dtype), (sums[:, 1 + C:] / safe).to(weight.dtype)
+    return (sums[:, 1 : 1 + C] / safe).to(sparse.dtype), (sums[:, 1 + C :] / safe).to(weight.dtype)
 
 
 def default_dilations(scales: int, coarsest: int = 2) -> list[int]:
@@ -65,7 +66,12 @@ def _per_scale(name: str, value: TensorOrList, sizes: list[tuple[int, int]]) -> 
     if value is None:
         return [None] * len(sizes)
     if isinstance(value, Tensor):
-        return [value if tuple(value.shape[-2:]) == s else F.interpolate(value, size=s, mode="bilinear", align_corners=False) for s in sizes]
+        return [
+            value
+            if tuple(value.shape[-2:]) == s
+            else F.interpolate(value, size=s, mode="bilinear", align_corners=False)
+            for s in sizes
+        ]
     items = list(value)
     if len(items) != len(sizes):
         raise ValueError(f"{name} has {len(items)} entries, expected one per scale ({len(sizes)})")
@@ -122,7 +128,10 @@ def coarse_to_fine_propagate(
         raise ValueError("sparse and sparse_weight must be given together")
     confs = _per_scale("confidences", confidences, sizes)
     if isinstance(sparse, Tensor) and isinstance(sparse_weight, Tensor):
-        pooled = [pool_sparse(sparse, sparse_weight, s) if tuple(sparse.shape[-2:]) != s else (sparse, sparse_weight) for s in sizes]
+        pooled = [
+            pool_sparse(sparse, sparse_weight, s) if tuple(sparse.shape[-2:]) != s else (sparse, sparse_weight)
+            for s in sizes
+        ]
         sps, sws = [p[0] for p in pooled], [p[1] for p in pooled]
     else:
         sps = _per_scale("sparse", sparse, sizes)
@@ -133,9 +142,18 @@ def coarse_to_fine_propagate(
         if s > 0:
             state = F.interpolate(state, size=sizes[s], mode="bilinear", align_corners=False)
         state = dilated_propagate(
-            state, affinities[s], kernel_size=kernel_size, dilation=dil[s], iterations=its[s],
-            confidence=confs[s], sparse=sps[s], sparse_weight=sws[s], center=center,
-            padding=padding, inject=inject, backend=backend,
+            state,
+            affinities[s],
+            kernel_size=kernel_size,
+            dilation=dil[s],
+            iterations=its[s],
+            confidence=confs[s],
+            sparse=sps[s],
+            sparse_weight=sws[s],
+            center=center,
+            padding=padding,
+            inject=inject,
+            backend=backend,
         )
         results.append(state)
     return results if return_all else results[-1]

@@ -3,6 +3,7 @@
 Every error names the argument, the value received and what was expected, so a caller never
 has to read a kernel to learn what went wrong.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -39,7 +40,9 @@ def check_kernel_size(kernel_size: object) -> None:
         raise ValueError(f"kernel_size must be odd and at most {MAX_KERNEL_SIZE} (3, 5, 7, ...), got {kernel_size}")
 
 
-def check_options(*, kernel_size: object, dilation: object, iterations: object, center: object, padding: object, inject: object) -> None:
+def check_options(
+    *, kernel_size: object, dilation: object, iterations: object, center: object, padding: object, inject: object
+) -> None:
     """Validates the non-tensor options of the op (shared by the op and the nn modules)."""
     check_kernel_size(kernel_size)
     check_int("dilation", dilation, 1)
@@ -102,7 +105,9 @@ def check_propagate_args(
 ) -> None:
     """Validates a ``dilated_propagate`` call; raises TypeError or ValueError naming the culprit."""
     _check_x(x)
-    check_options(kernel_size=kernel_size, dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
+    check_options(
+        kernel_size=kernel_size, dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject
+    )
     if not isinstance(affinity, Tensor):
         raise TypeError(f"affinity must be a torch.Tensor, got {type(affinity).__name__}")
     if affinity.dim() != 4:
@@ -136,16 +141,30 @@ def _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W) -> bool:
 
 
 def _options_ok(kernel_size, dilation, iterations) -> bool:
-    return (type(kernel_size) is int and kernel_size in _ODD_KERNELS and type(dilation) is int and dilation >= 1
-            and type(iterations) is int and iterations >= 0)
+    return (
+        type(kernel_size) is int
+        and kernel_size in _ODD_KERNELS
+        and type(dilation) is int
+        and dilation >= 1
+        and type(iterations) is int
+        and iterations >= 0
+    )
 
 
-def _dilated_ok(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding,
-                inject) -> bool:
+def _dilated_ok(
+    x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject
+) -> bool:
     """The whole contract as one expression, true for a valid call: the common case costs
     ~2 µs instead of the ~6 µs of the checks below, which run only to find what is wrong."""
-    if not (isinstance(x, Tensor) and x.dim() == 4 and _options_ok(kernel_size, dilation, iterations)
-            and center in CENTERS and padding in PADDINGS and inject in INJECTS and isinstance(affinity, Tensor)):
+    if not (
+        isinstance(x, Tensor)
+        and x.dim() == 4
+        and _options_ok(kernel_size, dilation, iterations)
+        and center in CENTERS
+        and padding in PADDINGS
+        and inject in INJECTS
+        and isinstance(affinity, Tensor)
+    ):
         return False
     dtype, device = x.dtype, x.device
     if dtype not in SUPPORTED_DTYPES or affinity.dim() != 4:
@@ -153,9 +172,12 @@ def _dilated_ok(x, affinity, confidence, sparse, sparse_weight, kernel_size, dil
     B, C, H, W = x.shape
     K = affinity.shape[1]
     kk = kernel_size * kernel_size
-    return ((K == kk - 1 or K == kk) and _like(affinity, dtype, device, (B, K, H, W))
-            and (confidence is None or _like(confidence, dtype, device, (B, 1, H, W)))
-            and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W))
+    return (
+        (K == kk - 1 or K == kk)
+        and _like(affinity, dtype, device, (B, K, H, W))
+        and (confidence is None or _like(confidence, dtype, device, (B, 1, H, W)))
+        and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W)
+    )
 
 
 def check_dilated_call(tensors: tuple, options: tuple) -> None:
@@ -167,9 +189,19 @@ def check_dilated_call(tensors: tuple, options: tuple) -> None:
         return
     x, affinity, confidence, sparse, sparse_weight = tensors
     kernel_size, dilation, iterations, center, padding, inject = options
-    check_propagate_args(x, affinity, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-                         confidence=confidence, sparse=sparse, sparse_weight=sparse_weight, center=center,
-                         padding=padding, inject=inject)
+    check_propagate_args(
+        x,
+        affinity,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        confidence=confidence,
+        sparse=sparse,
+        sparse_weight=sparse_weight,
+        center=center,
+        padding=padding,
+        inject=inject,
+    )
     check_dtype_supported(x)
 
 
@@ -177,16 +209,33 @@ def check_deformable_call(tensors: tuple, options: tuple) -> None:
     """check_deformable_args and check_dtype_supported in the registered op's argument order."""
     x, affinity, offset, sparse, sparse_weight = tensors
     kernel_size, dilation, iterations, inject = options
-    if (isinstance(x, Tensor) and x.dim() == 4 and _options_ok(kernel_size, dilation, iterations) and inject in INJECTS
-            and x.dtype in SUPPORTED_DTYPES):
+    if (
+        isinstance(x, Tensor)
+        and x.dim() == 4
+        and _options_ok(kernel_size, dilation, iterations)
+        and inject in INJECTS
+        and x.dtype in SUPPORTED_DTYPES
+    ):
         B, C, H, W = x.shape
         kk = kernel_size * kernel_size
         dtype, device = x.dtype, x.device
-        if (_like(affinity, dtype, device, (B, kk, H, W)) and _like(offset, dtype, device, (B, 2 * kk, H, W))
-                and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W)):
+        if (
+            _like(affinity, dtype, device, (B, kk, H, W))
+            and _like(offset, dtype, device, (B, 2 * kk, H, W))
+            and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W)
+        ):
             return
-    check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-                          sparse=sparse, sparse_weight=sparse_weight, inject=inject)
+    check_deformable_args(
+        x,
+        affinity,
+        offset,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        sparse=sparse,
+        sparse_weight=sparse_weight,
+        inject=inject,
+    )
     check_dtype_supported(x)
 
 
@@ -215,7 +264,10 @@ def check_deformable_args(
     check_choice("inject", inject, INJECTS)
     B, C, H, W = x.shape
     kk = kernel_size * kernel_size
-    for name, t, channels, doc in (("affinity", affinity, kk, "(B,k*k,H,W)"), ("offset", offset, 2 * kk, "(B,2*k*k,H,W)")):
+    for name, t, channels, doc in (
+        ("affinity", affinity, kk, "(B,k*k,H,W)"),
+        ("offset", offset, 2 * kk, "(B,2*k*k,H,W)"),
+    ):
         if not isinstance(t, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
         if t.dim() != 4:

@@ -4,6 +4,7 @@ Plain differentiable PyTorch on any device and float dtype, written for clarity 
 speed: neighbours come from ``F.unfold`` (zero padding) or a replicate pad followed by unfold,
 exactly the way peer SPN codebases gather them.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -54,17 +55,47 @@ def dilated_propagate(
     (B,1,H,W); sparse (B,C,H,W). Returns (B,C,H,W) in x's dtype.
     """
     check_propagate_args(
-        x, affinity, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-        confidence=confidence, sparse=sparse, sparse_weight=sparse_weight,
-        center=center, padding=padding, inject=inject,
+        x,
+        affinity,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        confidence=confidence,
+        sparse=sparse,
+        sparse_weight=sparse_weight,
+        center=center,
+        padding=padding,
+        inject=inject,
     )
-    return propagate_unchecked(x, affinity, confidence, sparse, sparse_weight, kernel_size=kernel_size,
-                               dilation=dilation, iterations=iterations, center=center, padding=padding, inject=inject)
+    return propagate_unchecked(
+        x,
+        affinity,
+        confidence,
+        sparse,
+        sparse_weight,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        center=center,
+        padding=padding,
+        inject=inject,
+    )
 
 
-def propagate_unchecked(x: Tensor, affinity: Tensor, confidence: Optional[Tensor], sparse: Optional[Tensor],
-                        sparse_weight: Optional[Tensor], *, kernel_size: int, dilation: int, iterations: int,
-                        center: str, padding: str, inject: str) -> Tensor:
+def propagate_unchecked(
+    x: Tensor,
+    affinity: Tensor,
+    confidence: Optional[Tensor],
+    sparse: Optional[Tensor],
+    sparse_weight: Optional[Tensor],
+    *,
+    kernel_size: int,
+    dilation: int,
+    iterations: int,
+    center: str,
+    padding: str,
+    inject: str,
+) -> Tensor:
     """dilated_propagate on arguments already checked (the backend entry: the public op checks once)."""
     kk = kernel_size * kernel_size
     c = kk // 2
@@ -125,15 +156,42 @@ def deformable_propagate(
     window (centre included), p_n = ((u - k//2)·d, (v - k//2)·d) row-major; offset (B,2k²,H,W)
     holds (dy, dx) per window position (DCN layout). Sparse blending as dilated_propagate.
     """
-    check_deformable_args(x, affinity, offset, kernel_size=kernel_size, dilation=dilation, iterations=iterations,
-                          sparse=sparse, sparse_weight=sparse_weight, inject=inject)
-    return deformable_unchecked(x, affinity, offset, sparse, sparse_weight, kernel_size=kernel_size, dilation=dilation,
-                                iterations=iterations, inject=inject)
+    check_deformable_args(
+        x,
+        affinity,
+        offset,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        sparse=sparse,
+        sparse_weight=sparse_weight,
+        inject=inject,
+    )
+    return deformable_unchecked(
+        x,
+        affinity,
+        offset,
+        sparse,
+        sparse_weight,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        inject=inject,
+    )
 
 
-def deformable_unchecked(x: Tensor, affinity: Tensor, offset: Tensor, sparse: Optional[Tensor],
-                         sparse_weight: Optional[Tensor], *, kernel_size: int, dilation: int, iterations: int,
-                         inject: str) -> Tensor:
+def deformable_unchecked(
+    x: Tensor,
+    affinity: Tensor,
+    offset: Tensor,
+    sparse: Optional[Tensor],
+    sparse_weight: Optional[Tensor],
+    *,
+    kernel_size: int,
+    dilation: int,
+    iterations: int,
+    inject: str,
+) -> Tensor:
     """deformable_propagate on arguments already checked."""
     B, C, H, W = x.shape
     k, kk = kernel_size, kernel_size * kernel_size

@@ -4,6 +4,7 @@ A checkpoint holds the model (unwrapped from DDP), optimizer, LR scheduler and A
 states, the epoch and global step reached, the RNG states of torch, numpy and Python, the
 training configuration (so ``eval`` can rebuild the model) and the logged history.
 """
+
 from __future__ import annotations
 
 import os
@@ -60,7 +61,9 @@ def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cp
     return state
 
 
-def model_from_checkpoint(path: PathLike, *, backend: Any = None, map_location: Union[str, torch.device] = "cpu") -> torch.nn.Module:
+def model_from_checkpoint(
+    path: PathLike, *, backend: Any = None, map_location: Union[str, torch.device] = "cpu"
+) -> torch.nn.Module:
     """Rebuilds the trained model of a checkpoint, in eval mode."""
     return model_from_state(load_checkpoint(path, map_location), path, backend=backend)
 
@@ -70,8 +73,10 @@ def model_from_state(state: dict[str, Any], path: PathLike, *, backend: Any = No
     only names it in errors), in eval mode."""
     cfg = state["config"]
     if not isinstance(cfg, dict) or not {"model", "max_depth"} <= set(cfg):
-        raise ValueError(f"{str(path)!r} is not an sspn-ops training checkpoint (its 'config' lacks 'model' and "
-                         f"'max_depth', got {sorted(cfg) if isinstance(cfg, dict) else type(cfg).__name__})")
+        raise ValueError(
+            f"{str(path)!r} is not an sspn-ops training checkpoint (its 'config' lacks 'model' and "
+            f"'max_depth', got {sorted(cfg) if isinstance(cfg, dict) else type(cfg).__name__})"
+        )
     model = build_model(cfg["model"], max_depth=cfg["max_depth"], backend=backend)
     model.load_state_dict(state["model"])
     return model.eval()

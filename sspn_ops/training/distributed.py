@@ -5,6 +5,7 @@ several machines) sets RANK, WORLD_SIZE and LOCAL_RANK; :func:`setup` joins the 
 from them (NCCL for CUDA, gloo for CPU) and picks this process's device. Without them it is a
 single process and nothing is initialised.
 """
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Evaluating a depth-completion model: the paper's table (RMSE, REL, δ1.02/1.05/1.10)."""
+
 from __future__ import annotations
 
 from typing import Iterable, Optional
@@ -13,8 +14,9 @@ PAPER_METRICS = ("rmse", "rel", "d102", "d105", "d110")
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, batches: Iterable[dict], device: torch.device, *,
-             progress: Optional[object] = None) -> dict[str, float]:
+def evaluate(
+    model: nn.Module, batches: Iterable[dict], device: torch.device, *, progress: Optional[object] = None
+) -> dict[str, float]:
     """Mean over images of every :func:`sspn_ops.depth_metrics` metric (ground truth > 0 only;
     an image with no valid ground-truth pixel is left out, NaN when every image is).
 

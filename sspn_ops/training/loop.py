@@ -11,6 +11,7 @@ Randomness: the models' initial weights come from ``seed``; the order of the fra
 ``seed`` and the epoch (DistributedSampler); sampling and augmentation from (seed, epoch,
 sample) in the dataset. A resumed run therefore replays exactly what an uninterrupted one does.
 """
+
 from __future__ import annotations
 
 import csv
@@ -25,11 +26,11 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from ..models import MODELS, build_model
 from . import distributed
 from .checkpoint import load_checkpoint, restore_rng_states, rng_states, save_checkpoint
 from .evaluation import evaluate
 from .loss import multiscale_l1_loss
-from ..models import MODELS, build_model
 
 AMP_MODES = ("off", "bf16", "fp16")
 LOGGERS = ("csv", "tensorboard")
@@ -119,8 +120,16 @@ def _steps_per_epoch(n: int, cfg: TrainConfig, world: int) -> int:
     return math.ceil(n / world) // (cfg.batch_size // world)
 
 
-def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, rgb: Tensor,
-               sparse: Tensor, mask: Tensor, gt: Tensor, amp_dtype: Optional[torch.dtype] = None) -> Tensor:
+def train_step(
+    net: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    rgb: Tensor,
+    sparse: Tensor,
+    mask: Tensor,
+    gt: Tensor,
+    amp_dtype: Optional[torch.dtype] = None,
+) -> Tensor:
     """One optimisation step: forward (under autocast when ``amp_dtype`` is given), the
     multi-scale L1 loss in float32, backward through the scaler, optimizer step. Returns the loss.
     rgb (B,3,H,W) in [0,1]; sparse, mask, gt (B,1,H,W), depths in metres."""
@@ -150,7 +159,9 @@ def train(cfg: TrainConfig, train_set: Dataset, val_set: Optional[Dataset] = Non
         distributed.teardown(ctx)
 
 
-def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_set: Optional[Dataset], resume: bool) -> dict:
+def _train(
+    cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_set: Optional[Dataset], resume: bool
+) -> dict:
     out = Path(cfg.out)
     if ctx.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -181,24 +192,39 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
         # batches per epoch (batch size, number of processes, training-set size).
         saved = state.get("steps_per_epoch", steps_per_epoch)
         if saved != steps_per_epoch or state["config"]["batch_size"] != cfg.batch_size:
-            raise ValueError(f"--resume: {out / LAST} was trained with batch_size {state['config']['batch_size']} and "
-                             f"{saved} steps per epoch; this run has batch_size {cfg.batch_size} and {steps_per_epoch} "
-                             "(same batch size, processes and training set needed to resume)")
+            raise ValueError(
+                f"--resume: {out / LAST} was trained with batch_size {state['config']['batch_size']} and "
+                f"{saved} steps per epoch; this run has batch_size {cfg.batch_size} and {steps_per_epoch} "
+                "(same batch size, processes and training set needed to resume)"
+            )
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         scaler.load_state_dict(state["scaler"])
         epoch, step, history = state["epoch"], state["step"], state["history"]
         restore_rng_states(state["rng"])
-    net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None) \
-        if ctx.distributed else model
+    net = (
+        torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None
+        )
+        if ctx.distributed
+        else model
+    )
 
     logs = None
     if ctx.main:
         if cfg.log == "csv":
-            logs = (_CsvLog(out / "train_log.csv", ["step", "epoch", "loss", "lr"], history["steps"]),
-                    _CsvLog(out / "eval_log.csv", ["epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae"],
-                            [{k: e[k] for k in ("epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae")} for e in history["evals"]]))
+            logs = (
+                _CsvLog(out / "train_log.csv", ["step", "epoch", "loss", "lr"], history["steps"]),
+                _CsvLog(
+                    out / "eval_log.csv",
+                    ["epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae"],
+                    [
+                        {k: e[k] for k in ("epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae")}
+                        for e in history["evals"]
+                    ],
+                ),
+            )
         else:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -207,25 +233,42 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
             logs = SummaryWriter(str(out / "tensorboard"), purge_step=step)
 
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
-    total_steps = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    total_steps = (
+        cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    )
     from tqdm import tqdm
 
-    bar = tqdm(total=total_steps, initial=step, desc=f"train {cfg.model}", disable=not (cfg.progress and ctx.main),
-               file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        desc=f"train {cfg.model}",
+        disable=not (cfg.progress and ctx.main),
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
     running = None
     while epoch < cfg.epochs and step < total_steps:
-        sampler = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=cfg.seed,
-                                     drop_last=False)
+        sampler = DistributedSampler(
+            train_set, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=cfg.seed, drop_last=False
+        )
         sampler.set_epoch(epoch)
         if hasattr(train_set, "set_epoch"):
             train_set.set_epoch(epoch)
         done_in_epoch = step - epoch * steps_per_epoch
-        loader = DataLoader(train_set, batch_size=per_rank, sampler=_Skip(sampler, done_in_epoch * per_rank),
-                            num_workers=cfg.workers, drop_last=True, pin_memory=ctx.device.type == "cuda")
+        loader = DataLoader(
+            train_set,
+            batch_size=per_rank,
+            sampler=_Skip(sampler, done_in_epoch * per_rank),
+            num_workers=cfg.workers,
+            drop_last=True,
+            pin_memory=ctx.device.type == "cuda",
+        )
         for batch in loader:
             if step - epoch * steps_per_epoch >= steps_per_epoch or step >= total_steps:
                 break
-            rgb, sparse, mask, gt = (batch[k].to(ctx.device, non_blocking=True) for k in ("rgb", "sparse", "mask", "gt"))
+            rgb, sparse, mask, gt = (
+                batch[k].to(ctx.device, non_blocking=True) for k in ("rgb", "sparse", "mask", "gt")
+            )
             loss = train_step(net, optimizer, scaler, rgb, sparse, mask, gt, amp_dtype)
             step += 1
             value = float(distributed.all_mean(loss.detach(), ctx))
@@ -247,8 +290,10 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, train_set: Dataset, val_s
             if metrics is not None:
                 history["evals"].append({"epoch": epoch, "step": step, **metrics})
                 _log_eval(logs, history["evals"][-1])
-                bar.write(f"epoch {epoch}: RMSE {metrics['rmse']:.3f} m, REL {metrics['rel']:.3f}, "
-                          f"δ1.05 {metrics['d105']:.1f} %")
+                bar.write(
+                    f"epoch {epoch}: RMSE {metrics['rmse']:.3f} m, REL {metrics['rel']:.3f}, "
+                    f"δ1.05 {metrics['d105']:.1f} %"
+                )
         _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch)
     bar.close()
     if step % steps_per_epoch:  # stopped mid-epoch by max_steps: keep the state for a resume
@@ -290,8 +335,19 @@ def _evaluate(model, val_set, ctx, cfg) -> Optional[dict]:
 
 def _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch) -> None:
     if ctx.main:
-        save_checkpoint(out / LAST, {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "rng": rng_states(),
-            "config": asdict(cfg), "history": history, "steps_per_epoch": steps_per_epoch})
+        save_checkpoint(
+            out / LAST,
+            {
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "scaler": scaler.state_dict(),
+                "epoch": epoch,
+                "step": step,
+                "rng": rng_states(),
+                "config": asdict(cfg),
+                "history": history,
+                "steps_per_epoch": steps_per_epoch,
+            },
+        )
     distributed.barrier(ctx)

@@ -6,6 +6,7 @@
 input is pooled, :func:`sspn_ops.pool_sparse`), and a coarse pixel is valid when any of the
 fine pixels it covers is. With a single prediction this is the plain masked L1.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence, Union
@@ -16,8 +17,13 @@ from torch import Tensor
 from ..ops.schedule import pool_sparse
 
 
-def multiscale_l1_loss(predictions: Union[Tensor, Sequence[Tensor]], gt: Tensor, valid: Optional[Tensor] = None,
-                       *, weights: Optional[Sequence[float]] = None) -> Tensor:
+def multiscale_l1_loss(
+    predictions: Union[Tensor, Sequence[Tensor]],
+    gt: Tensor,
+    valid: Optional[Tensor] = None,
+    *,
+    weights: Optional[Sequence[float]] = None,
+) -> Tensor:
     """Weighted sum over scales of the L1 error on valid pixels.
 
     Args:

@@ -1,4 +1,5 @@
 """The loss-curve figure of a training run (matplotlib, imported lazily)."""
+
 from __future__ import annotations
 
 from pathlib import Path

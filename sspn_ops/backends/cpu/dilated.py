@@ -4,41 +4,97 @@ The kernels get the tensors' addresses (their shapes and dtypes checked by contr
 contiguous by custom_op.BackendOps), release the GIL, and run on
 ``torch.get_num_threads()`` threads of torch's own OpenMP runtime (csrc/common/parallel_for.h).
 """
+
 from __future__ import annotations
 
 import torch
-from torch import Tensor
 
 from ...spec.contract import check_dilated_call
 from ..custom_op import DILATED, address, empty_like_or_none, or_empty, register
 from .extension import native, require_extension, workspace_states
 
-def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject,
-             save_states):
+
+def _forward(
+    x,
+    affinity,
+    confidence,
+    sparse,
+    sparse_weight,
+    kernel_size,
+    dilation,
+    iterations,
+    center,
+    padding,
+    inject,
+    save_states,
+):
     require_extension()
     out = torch.empty_like(x)
     states = workspace_states((iterations, *x.shape), x) if save_states else None
     B, C, H, W = x.shape
-    native.forward_ptr(x.dtype == torch.float64, B, C, H, W, affinity.shape[1], x.data_ptr(), affinity.data_ptr(),
-                   address(confidence), address(sparse), address(sparse_weight), out.data_ptr(),
-                   states.data_ptr() if save_states and iterations > 0 else 0, kernel_size, dilation, iterations,
-                   center, padding, inject, torch.get_num_threads())
+    native.forward_ptr(
+        x.dtype == torch.float64,
+        B,
+        C,
+        H,
+        W,
+        affinity.shape[1],
+        x.data_ptr(),
+        affinity.data_ptr(),
+        address(confidence),
+        address(sparse),
+        address(sparse_weight),
+        out.data_ptr(),
+        states.data_ptr() if save_states and iterations > 0 else 0,
+        kernel_size,
+        dilation,
+        iterations,
+        center,
+        padding,
+        inject,
+        torch.get_num_threads(),
+    )
     return out, states
 
 
-def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center,
-              padding, inject, sparse_grads):
+def _backward(
+    grad_out,
+    x,
+    affinity,
+    confidence,
+    sparse,
+    sparse_weight,
+    states,
+    kernel_size,
+    dilation,
+    iterations,
+    center,
+    padding,
+    inject,
+    sparse_grads,
+):
     # sparse_grads is not used: the C++ kernels compute every gradient (custom_op.py drops them).
     require_extension()
     gx, ga = torch.empty_like(x), torch.empty_like(affinity)
     gq, gs, gsw = (empty_like_or_none(t) for t in (confidence, sparse, sparse_weight))
     B, C, H, W = x.shape
-    native.backward_ptr(x.dtype == torch.float64, B, C, H, W, affinity.shape[1],
-                    [address(t) for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq,
-                                          gs, gsw)],
-                    kernel_size, dilation, iterations, center, padding, inject, torch.get_num_threads())
+    native.backward_ptr(
+        x.dtype == torch.float64,
+        B,
+        C,
+        H,
+        W,
+        affinity.shape[1],
+        [address(t) for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw)],
+        kernel_size,
+        dilation,
+        iterations,
+        center,
+        padding,
+        inject,
+        torch.get_num_threads(),
+    )
     return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
 
 
 OPS = register(DILATED, "cpu", _forward, _backward, check_dilated_call, device_types="cpu")
-

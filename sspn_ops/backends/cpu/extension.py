@@ -3,6 +3,7 @@
 Everything that needs the C++ kernels imports ``native`` from here, so a tree without a built
 extension fails in one place, with one message, and only when a CPU kernel is asked for.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -15,8 +16,9 @@ try:
     from . import _C as native
 except ImportError as exc:  # the package was used from a tree without a built extension
     native = None
-    IMPORT_ERROR: Optional[str] = (f"the compiled extension sspn_ops.backends.cpu._C could not be imported ({exc}); "
-                                   "reinstall with `pip install .`")
+    IMPORT_ERROR: Optional[str] = (
+        f"the compiled extension sspn_ops.backends.cpu._C could not be imported ({exc}); reinstall with `pip install .`"
+    )
 else:
     IMPORT_ERROR = None
 

@@ -11,6 +11,7 @@ the samples that read each pixel, sorted by sample, with each entry's weight com
 call. Either way the blends' gradients are fused into the step kernels (see
 deformable_warp_kernels.py).
 """
+
 from __future__ import annotations
 
 import torch
@@ -27,8 +28,10 @@ def check_int32(x: Tensor, k: int, iterations: int) -> None:
     B, C, H, W = x.shape
     largest = max(4 * B * H * W * k * k, 2 * max(iterations, 1) * x.numel())
     if largest >= 2**31:
-        raise ValueError(f"the warp backend indexes with 32-bit offsets; this call needs {largest} entries "
-                         f"(x {tuple(x.shape)}, kernel_size {k}, {iterations} iterations): split the batch")
+        raise ValueError(
+            f"the warp backend indexes with 32-bit offsets; this call needs {largest} entries "
+            f"(x {tuple(x.shape)}, kernel_size {k}, {iterations} iterations): split the batch"
+        )
 
 
 def _mode(sparse, inject: str):
@@ -59,8 +62,18 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
         work = x.new_empty((2, *x.shape)) if T > 1 else None
         s_buf = torch.lerp(x, sparse, sparse_weight.expand_as(x)) if mode == "before" else x
     step = ctx.recorded("step", B * H * W)
-    step.set(aff=affinity, off=offset, write_y=int(save_states), sparse=sparse, sw=sparse_weight, B=B, C=C, H=H, W=W,
-             d=dilation)
+    step.set(
+        aff=affinity,
+        off=offset,
+        write_y=int(save_states),
+        sparse=sparse,
+        sw=sparse_weight,
+        B=B,
+        C=C,
+        H=H,
+        W=W,
+        d=dilation,
+    )
     s_base = 0
     for t in range(T):
         last = t == T - 1
@@ -71,8 +84,15 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
         else:
             nxt, n_base = work[t % 2], 0
         y, y_base = (states, (T + t) * n) if save_states else (out, 0)
-        step.set(S=s_buf, s_base=s_base, y=y, y_base=y_base, nxt=nxt, nxt_base=n_base,
-                 blend=int(mode == "after" if last else mode is not None))
+        step.set(
+            S=s_buf,
+            s_base=s_base,
+            y=y,
+            y_base=y_base,
+            nxt=nxt,
+            nxt_base=n_base,
+            blend=int(mode == "after" if last else mode is not None),
+        )
         step.launch(st)
         s_buf, s_base = nxt, n_base
     first.done()
@@ -98,8 +118,20 @@ def _csr(ctx: Context, st, offset: Tensor, B: int, H: int, W: int, dilation: int
     return rowptr, ent
 
 
-def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kernel_size, dilation, iterations, inject,
-              sparse_grads):
+def _backward(
+    grad_out,
+    x,
+    affinity,
+    offset,
+    sparse,
+    sparse_weight,
+    states,
+    kernel_size,
+    dilation,
+    iterations,
+    inject,
+    sparse_grads,
+):
     if IMPORT_ERROR:
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
@@ -110,7 +142,9 @@ def _backward(grad_out, x, affinity, offset, sparse, sparse_weight, states, kern
     check_int32(x, kernel_size, T)
     ctx = context(x, KERNELS, (kernel_size,))
     first = FirstCall(ctx)
-    g = dict(aff=affinity, off=offset, ga=ga, go=go, states=states, x=x, sparse=sparse, sw=sparse_weight, gs=gs, gsw=gsw)
+    g = dict(
+        aff=affinity, off=offset, ga=ga, go=go, states=states, x=x, sparse=sparse, sw=sparse_weight, gs=gs, gsw=gsw
+    )
     steps = _steps_gather if torch.are_deterministic_algorithms_enabled() else _steps_scatter
     gx = steps(ctx, stream(x), g, grad_out, x, offset, _mode(sparse, inject), B, C, H, W, T, dilation)
     first.done()
@@ -169,13 +203,26 @@ def _steps_gather(ctx, st, a, grad_out, x, offset, mode, B, C, H, W, T, d):
     work = x.new_empty((2, *x.shape)) if T > 1 or mode == "after" else None
     gx = torch.empty_like(x)
     blend = ctx.recorded("blend_grad", P)
-    blend.set(y=a["states"], sparse=a["sparse"], sw=a["sw"], grad_sparse=a["gs"], grad_sw=a["gsw"], clear=0, C=C, H=H,
-              W=W)
+    blend.set(
+        y=a["states"], sparse=a["sparse"], sw=a["sw"], grad_sparse=a["gs"], grad_sw=a["gsw"], clear=0, C=C, H=H, W=W
+    )
     grad = ctx.recorded("param_grad", P)
     grad.set(S=a["states"], aff=a["aff"], off=a["off"], ga=a["ga"], go=a["go"], scatter=0, B=B, C=C, H=H, W=W, d=d)
     gather = ctx.recorded("gather_grad", P)
-    gather.set(rowptr=rowptr, src=ent, w=weights, before=int(mode == "before"), sparse=a["sparse"], sw=a["sw"],
-               grad_sparse=a["gs"], grad_sw=a["gsw"], B=B, C=C, H=H, W=W)
+    gather.set(
+        rowptr=rowptr,
+        src=ent,
+        w=weights,
+        before=int(mode == "before"),
+        sparse=a["sparse"],
+        sw=a["sw"],
+        grad_sparse=a["gs"],
+        grad_sw=a["gsw"],
+        B=B,
+        C=C,
+        H=H,
+        W=W,
+    )
     g, g_slot = grad_out, None  # the gradient with respect to y_t, and which work plane holds it
     for t in range(T - 1, -1, -1):
         if mode == "after":  # through the blend after step t

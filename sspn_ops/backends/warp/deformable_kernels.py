@@ -13,6 +13,7 @@ after sorting, `entry_weights` replaces each code by its source pixel and stores
 Arrays are flat 1-D views of contiguous tensors, indexed with 32-bit offsets; states live in one
 (2, T, B, C, H, W) buffer ([0][t] = S_t, the input of step t; [1][t] = y_t, its output).
 """
+
 # No "from __future__ import annotations": Warp reads the annotations as objects, and those of
 # the kernels defined in kernels() refer to its local dtype.
 import functools
@@ -58,10 +59,25 @@ def kernels(dtype, k: int) -> dict:
         return 0
 
     @KERNEL
-    def step(S: wp.array(dtype=dtype), s_base: int, aff: wp.array(dtype=dtype), off: wp.array(dtype=dtype),
-             y: wp.array(dtype=dtype), y_base: int, write_y: int, nxt: wp.array(dtype=dtype), nxt_base: int,
-             blend: int, sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype), B: int, C: int, H: int, W: int,
-             d: int):
+    def step(
+        S: wp.array(dtype=dtype),
+        s_base: int,
+        aff: wp.array(dtype=dtype),
+        off: wp.array(dtype=dtype),
+        y: wp.array(dtype=dtype),
+        y_base: int,
+        write_y: int,
+        nxt: wp.array(dtype=dtype),
+        nxt_base: int,
+        blend: int,
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        d: int,
+    ):
         # y(p) = sum_pos a_pos(p) * bilinear(S, p + p_pos + offset_pos(p)), corners outside 0;
         # y is stored if write_y, and nxt = sw*sparse + (1-sw)*y (blend) or y (the next
         # step's input, or the output) always: no separate blend or copy per step.
@@ -94,9 +110,22 @@ def kernels(dtype, k: int) -> dict:
             nxt[nxt_base + i] = acc
 
     @KERNEL
-    def param_grad(S: wp.array(dtype=dtype), s_base: int, h: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                   off: wp.array(dtype=dtype), ga: wp.array(dtype=dtype), go: wp.array(dtype=dtype),
-                   acc: wp.array(dtype=dtype), scatter: int, B: int, C: int, H: int, W: int, d: int):
+    def param_grad(
+        S: wp.array(dtype=dtype),
+        s_base: int,
+        h: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        off: wp.array(dtype=dtype),
+        ga: wp.array(dtype=dtype),
+        go: wp.array(dtype=dtype),
+        acc: wp.array(dtype=dtype),
+        scatter: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        d: int,
+    ):
         # Own-pixel gradients of one step, added to ga (B,kk,H,W) and go (B,2kk,H,W): each
         # element has one owner thread, so the sums are deterministic. With scatter, also the
         # state gradient: h * a_pos * corner weight added to acc (B,C,H,W) at every corner
@@ -140,9 +169,18 @@ def kernels(dtype, k: int) -> dict:
             go[(b * 2 * kk + 2 * pos + 1) * P + pix] += g_x
 
     @KERNEL
-    def list_targets(off: wp.array(dtype=dtype), counts: wp.array(dtype=wp.int32), rowptr: wp.array(dtype=wp.int32),
-                     cursor: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32), B: int, H: int, W: int, d: int,
-                     fill: int):
+    def list_targets(
+        off: wp.array(dtype=dtype),
+        counts: wp.array(dtype=wp.int32),
+        rowptr: wp.array(dtype=wp.int32),
+        cursor: wp.array(dtype=wp.int32),
+        ent: wp.array(dtype=wp.int32),
+        B: int,
+        H: int,
+        W: int,
+        d: int,
+        fill: int,
+    ):
         # Pass 1 (fill=0): counts[b*P + j] = how many (pixel, pos, corner) samples read pixel j.
         # Pass 2 (fill=1): each sample's code into a slot of row j; integer atomics only hand out
         # the slots, and sort_rows then fixes the order within each row.
@@ -194,8 +232,16 @@ def kernels(dtype, k: int) -> dict:
                     root = end  # done
 
     @KERNEL
-    def entry_weights(rowptr: wp.array(dtype=wp.int32), ent: wp.array(dtype=wp.int32), aff: wp.array(dtype=dtype),
-                      off: wp.array(dtype=dtype), w: wp.array(dtype=dtype), H: int, W: int, d: int):
+    def entry_weights(
+        rowptr: wp.array(dtype=wp.int32),
+        ent: wp.array(dtype=wp.int32),
+        aff: wp.array(dtype=dtype),
+        off: wp.array(dtype=dtype),
+        w: wp.array(dtype=dtype),
+        H: int,
+        W: int,
+        d: int,
+    ):
         # Once per backward (the offsets and affinities are the same at every step): each
         # sorted entry's code becomes its source pixel (within the image) and w its weight
         # a_pos(source) * corner weight, so that a step reads two sequential arrays and one
@@ -217,11 +263,24 @@ def kernels(dtype, k: int) -> dict:
             ent[slot] = src
 
     @KERNEL
-    def gather_grad(h: wp.array(dtype=dtype), rowptr: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32),
-                    w: wp.array(dtype=dtype), g_out: wp.array(dtype=dtype), before: int, xt: wp.array(dtype=dtype),
-                    xt_base: int, sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                    grad_sparse: wp.array(dtype=dtype), grad_sw: wp.array(dtype=dtype), B: int, C: int, H: int,
-                    W: int):
+    def gather_grad(
+        h: wp.array(dtype=dtype),
+        rowptr: wp.array(dtype=wp.int32),
+        src: wp.array(dtype=wp.int32),
+        w: wp.array(dtype=dtype),
+        g_out: wp.array(dtype=dtype),
+        before: int,
+        xt: wp.array(dtype=dtype),
+        xt_base: int,
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        grad_sparse: wp.array(dtype=dtype),
+        grad_sw: wp.array(dtype=dtype),
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+    ):
         # dL/dS(j) = sum over the samples e that read j of w(e) * h(source(e)), in the sorted
         # order of the entries (deterministic). With before (the step's input was
         # S = sw*sparse + (1-sw)*x_t) the blend's gradient in the same pass, each thread owning
@@ -252,9 +311,20 @@ def kernels(dtype, k: int) -> dict:
             grad_sw[tid] = grad_sw[tid] + acc
 
     @KERNEL
-    def blend_grad(g: wp.array(dtype=dtype), y: wp.array(dtype=dtype), y_base: int, sparse: wp.array(dtype=dtype),
-                   sw: wp.array(dtype=dtype), g_out: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
-                   grad_sw: wp.array(dtype=dtype), clear: int, C: int, H: int, W: int):
+    def blend_grad(
+        g: wp.array(dtype=dtype),
+        y: wp.array(dtype=dtype),
+        y_base: int,
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        g_out: wp.array(dtype=dtype),
+        grad_sparse: wp.array(dtype=dtype),
+        grad_sw: wp.array(dtype=dtype),
+        clear: int,
+        C: int,
+        H: int,
+        W: int,
+    ):
         # Through a blend out = sw*sparse + (1-sw)*y, one pass per pixel: g_out = (1-sw) g,
         # grad_sparse += sw g, grad_sw += sum_c (sparse - y) g. With clear, g is zeroed once
         # read, ready as the next step's scatter target.
@@ -274,5 +344,12 @@ def kernels(dtype, k: int) -> dict:
             g_out[i] = (dtype(1.0) - s) * gv
         grad_sw[tid] = grad_sw[tid] + acc
 
-    return {"step": step, "param_grad": param_grad, "list_targets": list_targets, "sort_rows": sort_rows,
-            "entry_weights": entry_weights, "gather_grad": gather_grad, "blend_grad": blend_grad}
+    return {
+        "step": step,
+        "param_grad": param_grad,
+        "list_targets": list_targets,
+        "sort_rows": sort_rows,
+        "entry_weights": entry_weights,
+        "gather_grad": gather_grad,
+        "blend_grad": blend_grad,
+    }

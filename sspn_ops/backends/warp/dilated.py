@@ -10,6 +10,7 @@ Warp is imported, initialised and its kernels compiled only on first use, never 
 processes. ``first_call_seconds()`` reports how long the first call of each (dtype, device,
 kernel configuration) took, kernel build or cache load included.
 """
+
 from __future__ import annotations
 
 import torch
@@ -27,19 +28,37 @@ __all__ = ["IMPORT_ERROR", "OPS", "first_call_seconds"]
 
 def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple:
     """The runtime flags every kernel takes last: derived centre, current centre, confidence."""
-    return int(affinity.shape[1] == kernel_size * kernel_size - 1), int(center == "current"), int(confidence is not None)
+    return (
+        int(affinity.shape[1] == kernel_size * kernel_size - 1),
+        int(center == "current"),
+        int(confidence is not None),
+    )
 
 
 def check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
     """The kernels index with 32-bit offsets: every buffer must hold fewer than 2**31 elements."""
     largest = max(x.numel() * max(iterations, 1), affinity.numel())
     if largest >= 2**31:
-        raise ValueError(f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} "
-                         f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch")
+        raise ValueError(
+            f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} "
+            f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch"
+        )
 
 
-def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilation, iterations, center, padding, inject,
-             save_states):
+def _forward(
+    x,
+    affinity,
+    confidence,
+    sparse,
+    sparse_weight,
+    kernel_size,
+    dilation,
+    iterations,
+    center,
+    padding,
+    inject,
+    save_states,
+):
     if IMPORT_ERROR:
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
@@ -70,8 +89,23 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
         if before:
             ctx.launch("blend", dims, st, x=x, sparse=sparse, sw=sparse_weight, out=S, C=C, H=H, W=W)  # into slot 0
         step = ctx.recorded("forward_step", threads)
-        step.set(x0=x, aff=affinity, conf=confidence, sparse=sparse, sw=sparse_weight, B=B, C=C, H=H, W=W, K=K,
-                 d=dilation, derived=derived, current=current, has_conf=has_conf, stride=threads)
+        step.set(
+            x0=x,
+            aff=affinity,
+            conf=confidence,
+            sparse=sparse,
+            sw=sparse_weight,
+            B=B,
+            C=C,
+            H=H,
+            W=W,
+            K=K,
+            d=dilation,
+            derived=derived,
+            current=current,
+            has_conf=has_conf,
+            stride=threads,
+        )
         set_step = step.setter("S", "s_slot", "out", "o_slot", "do_blend")
         s_buf, s_slot = S, 0
         for t in range(T):
@@ -85,15 +119,32 @@ def _forward(x, affinity, confidence, sparse, sparse_weight, kernel_size, dilati
             step.launch(st)
             s_buf, s_slot = dst, slot
 
-    run_chain(x, ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject,
-                  save_states),
-              tuple(address(t) for t in (x, affinity, confidence, sparse, sparse_weight, out, S, spare)), launches)
+    run_chain(
+        x,
+        ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject, save_states),
+        tuple(address(t) for t in (x, affinity, confidence, sparse, sparse_weight, out, S, spare)),
+        launches,
+    )
     first.done()
     return out, states
 
 
-def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, kernel_size, dilation, iterations, center,
-              padding, inject, sparse_grads):
+def _backward(
+    grad_out,
+    x,
+    affinity,
+    confidence,
+    sparse,
+    sparse_weight,
+    states,
+    kernel_size,
+    dilation,
+    iterations,
+    center,
+    padding,
+    inject,
+    sparse_grads,
+):
     if IMPORT_ERROR:
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
@@ -120,26 +171,83 @@ def _backward(grad_out, x, affinity, confidence, sparse, sparse_weight, states, 
     def launches(st) -> None:
         ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
         step = ctx.recorded("backward_step", dims)
-        step.set(wcp=wcp, aff=affinity, conf=confidence, sw=sparse_weight, B=B, C=C, derived=derived, current=current,
-                 has_conf=has_conf, H=H, W=W, K=K, d=dilation)
+        step.set(
+            wcp=wcp,
+            aff=affinity,
+            conf=confidence,
+            sw=sparse_weight,
+            B=B,
+            C=C,
+            derived=derived,
+            current=current,
+            has_conf=has_conf,
+            H=H,
+            W=W,
+            K=K,
+            d=dilation,
+        )
         set_step = step.setter("gin", "gin_slot", "gout", "gout_slot", "do_blend")
         for t in range(T - 1, -1, -1):
             gin, gin_slot = (grad_out, 0) if t == T - 1 else (hist, t)
             gout, slot = (gx, 0) if t == 0 else (hist, t - 1)
             set_step(gin, gin_slot, gout, slot, int(has_sparse and (inject == "after" or t + 1 < T)))
             step.launch(st)
-        ctx.launch("accumulate", dims, st, states=states, hist=hist, grad_out=grad_out, x=x, aff=affinity,
-                   conf=confidence, sparse=sparse, sw=sparse_weight, wcp=wcp, grad_x=gx, grad_aff=ga, grad_sparse=gs,
-                   grad_sw=gsw, T=T, B=B, C=C, has_sparse=has_sparse, sparse_grads=int(gs is not None),
-                   inject_after=int(inject == "after"), current=current, has_conf=has_conf, **geometry)
+        ctx.launch(
+            "accumulate",
+            dims,
+            st,
+            states=states,
+            hist=hist,
+            grad_out=grad_out,
+            x=x,
+            aff=affinity,
+            conf=confidence,
+            sparse=sparse,
+            sw=sparse_weight,
+            wcp=wcp,
+            grad_x=gx,
+            grad_aff=ga,
+            grad_sparse=gs,
+            grad_sw=gsw,
+            T=T,
+            B=B,
+            C=C,
+            has_sparse=has_sparse,
+            sparse_grads=int(gs is not None),
+            inject_after=int(inject == "after"),
+            current=current,
+            has_conf=has_conf,
+            **geometry,
+        )
         if has_conf:
             ctx.launch("confidence_grad", dims, st, aff=affinity, E=ga, grad_conf=gq, **geometry)
             ctx.launch("apply_confidence", dims, st, grad_aff=ga, conf=confidence, **geometry)
 
-    run_chain(x, ("backward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject,
-                  gs is not None),
-              tuple(address(t) for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs,
-                                         gsw, hist, wcp)), launches)
+    run_chain(
+        x,
+        (
+            "backward",
+            ctx.key,
+            B,
+            C,
+            H,
+            W,
+            K,
+            T,
+            dilation,
+            derived,
+            current,
+            has_conf,
+            has_sparse,
+            inject,
+            gs is not None,
+        ),
+        tuple(
+            address(t)
+            for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw, hist, wcp)
+        ),
+        launches,
+    )
     first.done()
     return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
 

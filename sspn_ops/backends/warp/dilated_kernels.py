@@ -98,8 +98,15 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
     centre = kk // 2
 
     @KERNEL
-    def blend(x: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-              out: wp.array(dtype=dtype), C: int, H: int, W: int):
+    def blend(
+        x: wp.array(dtype=dtype),
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        out: wp.array(dtype=dtype),
+        C: int,
+        H: int,
+        W: int,
+    ):
         tid = wp.tid()
         P = H * W
         b = tid // P
@@ -110,10 +117,28 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
             out[i] = w * sparse[i] + (dtype(1.0) - w) * x[i]
 
     @wp.func
-    def forward_pixel(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                      conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                      out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                      do_blend: int, derived: int, current: int, has_conf: int, tid: int):
+    def forward_pixel(
+        S: wp.array(dtype=dtype),
+        s_slot: int,
+        x0: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        out: wp.array(dtype=dtype),
+        o_slot: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        do_blend: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+        tid: int,
+    ):
         # Branch-free: every load uses an in-image (clamped) index and is issued whatever the
         # flags, so that the two dozen loads of a pixel are in flight together; masks select.
         P = H * W
@@ -158,17 +183,55 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
     pixels = FORWARD_PIXELS
 
     @KERNEL
-    def forward_step(S: wp.array(dtype=dtype), s_slot: int, x0: wp.array(dtype=dtype), aff: wp.array(dtype=dtype),
-                     conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                     out: wp.array(dtype=dtype), o_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                     do_blend: int, derived: int, current: int, has_conf: int, stride: int):
+    def forward_step(
+        S: wp.array(dtype=dtype),
+        s_slot: int,
+        x0: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        out: wp.array(dtype=dtype),
+        o_slot: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        do_blend: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+        stride: int,
+    ):
         # stride: the launch size, ceil(B*H*W / pixels). A thread past the end recomputes the
         # last pixel (the same value written twice) rather than branching around the work.
         tid = wp.tid()
         last = B * H * W - 1
         for j in range(pixels):
-            forward_pixel(S, s_slot, x0, aff, conf, sparse, sw, out, o_slot, B, C, H, W, K, d, do_blend, derived,
-                          current, has_conf, wp.min(tid + j * stride, last))
+            forward_pixel(
+                S,
+                s_slot,
+                x0,
+                aff,
+                conf,
+                sparse,
+                sw,
+                out,
+                o_slot,
+                B,
+                C,
+                H,
+                W,
+                K,
+                d,
+                do_blend,
+                derived,
+                current,
+                has_conf,
+                wp.min(tid + j * stride, last),
+            )
 
     return {"blend": blend, "forward_step": forward_step}
 
@@ -187,8 +250,17 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
     ivecN = wp.types.vector(length=NB, dtype=wp.int32)
 
     @KERNEL
-    def centre_weight(aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), wc_out: wp.array(dtype=dtype),
-                      H: int, W: int, K: int, d: int, derived: int, has_conf: int):
+    def centre_weight(
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        wc_out: wp.array(dtype=dtype),
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        derived: int,
+        has_conf: int,
+    ):
         tid = wp.tid()
         P = H * W
         b, rem, r, col = pixel_of(tid, H, W)
@@ -210,10 +282,27 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         wc_out[tid] = dtype(1.0) - wsum
 
     @wp.func
-    def backward_pixel(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
-                       aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                       gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                       do_blend: int, derived: int, current: int, has_conf: int, tid: int):
+    def backward_pixel(
+        gin: wp.array(dtype=dtype),
+        gin_slot: int,
+        wcp: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        gout: wp.array(dtype=dtype),
+        gout_slot: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        do_blend: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+        tid: int,
+    ):
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends.
         P = H * W
@@ -258,22 +347,77 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
             gout[(gout_slot * B + b) * C * P + ch * P + rem] = v
 
     @KERNEL
-    def backward_step(gin: wp.array(dtype=dtype), gin_slot: int, wcp: wp.array(dtype=dtype),
-                      aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sw: wp.array(dtype=dtype),
-                      gout: wp.array(dtype=dtype), gout_slot: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                      do_blend: int, derived: int, current: int, has_conf: int):
-        backward_pixel(gin, gin_slot, wcp, aff, conf, sw, gout, gout_slot, B, C, H, W, K, d, do_blend, derived,
-                       current, has_conf, wp.tid())
+    def backward_step(
+        gin: wp.array(dtype=dtype),
+        gin_slot: int,
+        wcp: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        gout: wp.array(dtype=dtype),
+        gout_slot: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        do_blend: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+    ):
+        backward_pixel(
+            gin,
+            gin_slot,
+            wcp,
+            aff,
+            conf,
+            sw,
+            gout,
+            gout_slot,
+            B,
+            C,
+            H,
+            W,
+            K,
+            d,
+            do_blend,
+            derived,
+            current,
+            has_conf,
+            wp.tid(),
+        )
 
     @HEAVY_KERNEL
-    def accumulate(states: wp.array(dtype=dtype), hist: wp.array(dtype=dtype), grad_out: wp.array(dtype=dtype),
-                   x: wp.array(dtype=dtype),
-                   aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), sparse: wp.array(dtype=dtype),
-                   sw: wp.array(dtype=dtype), wcp: wp.array(dtype=dtype), grad_x: wp.array(dtype=dtype),
-                   grad_aff: wp.array(dtype=dtype), grad_sparse: wp.array(dtype=dtype),
-                   grad_sw: wp.array(dtype=dtype), T: int, B: int, C: int, H: int, W: int, K: int, d: int,
-                   has_sparse: int, sparse_grads: int, inject_after: int, derived: int, current: int,
-                   has_conf: int):
+    def accumulate(
+        states: wp.array(dtype=dtype),
+        hist: wp.array(dtype=dtype),
+        grad_out: wp.array(dtype=dtype),
+        x: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        wcp: wp.array(dtype=dtype),
+        grad_x: wp.array(dtype=dtype),
+        grad_aff: wp.array(dtype=dtype),
+        grad_sparse: wp.array(dtype=dtype),
+        grad_sw: wp.array(dtype=dtype),
+        T: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        has_sparse: int,
+        sparse_grads: int,
+        inject_after: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+    ):
         # Per pixel i, over all steps and channels, in one sweep (steps outer, neighbours
         # unrolled inside, so that a step's loads are independent and in flight together):
         # G_n = sum h_t S_t(nb_n), G_c = sum h_t Y_t, with h_t = (1-sw) dL/dS_{t+1} on blending
@@ -363,8 +507,16 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
             grad_aff[a_base + (n + (1 - derived) * (p - n)) * P] = wp.where(derived != 0, G[n] - gc, G[n])
 
     @KERNEL
-    def confidence_grad(aff: wp.array(dtype=dtype), E: wp.array(dtype=dtype), grad_conf: wp.array(dtype=dtype),
-                        H: int, W: int, K: int, d: int, derived: int):
+    def confidence_grad(
+        aff: wp.array(dtype=dtype),
+        E: wp.array(dtype=dtype),
+        grad_conf: wp.array(dtype=dtype),
+        H: int,
+        W: int,
+        K: int,
+        d: int,
+        derived: int,
+    ):
         # dL/dq(j) = sum_n sum_{i reads j via n} a_n(i) E_n(i); E is laid out as the affinity
         # (the unscaled grad_affinity accumulate wrote).
         tid = wp.tid()
@@ -390,8 +542,9 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         grad_conf[tid] = total
 
     @KERNEL
-    def apply_confidence(grad_aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), H: int, W: int, K: int,
-                         d: int, derived: int):
+    def apply_confidence(
+        grad_aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), H: int, W: int, K: int, d: int, derived: int
+    ):
         # grad_affinity_n(i) = E_n(i) * q(i + off_n), in place (0 outside with zero padding).
         tid = wp.tid()
         P = H * W

@@ -20,6 +20,7 @@ the host work per launch decides whether an eager call keeps the GPU busy. A ful
 
 Warp is imported and initialised on first use, never by ``import sspn_ops``.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -32,8 +33,10 @@ from typing import Any, Optional
 import torch
 from torch import Tensor
 
-IMPORT_ERROR: Optional[str] = None if importlib.util.find_spec("warp") else (
-    "warp-lang is not installed (pip install 'sspn_ops[warp]', which pins the tested warp-lang release)"
+IMPORT_ERROR: Optional[str] = (
+    None
+    if importlib.util.find_spec("warp")
+    else ("warp-lang is not installed (pip install 'sspn_ops[warp]', which pins the tested warp-lang release)")
 )
 _FIRST_CALL: dict = {}
 _CONTEXTS: dict = {}
@@ -135,7 +138,9 @@ class Recorded:
             else:
                 inputs.append(0)
                 self.scalars[a.label] = i + 1
-        self.launcher = wp.launch(kernel, dim=dims, inputs=inputs, device=ctx.device, block_dim=ctx.block, record_cmd=True)
+        self.launcher = wp.launch(
+            kernel, dim=dims, inputs=inputs, device=ctx.device, block_dim=ctx.block, record_cmd=True
+        )
         self.params = self.launcher.params
         self.dummy = ctx.dummy
         self.name = kernel.key
@@ -237,8 +242,12 @@ def run_chain(like: Tensor, shape_key: tuple, addresses: tuple, launches) -> Non
                 g.capture_end()
         except RuntimeError as exc:  # a capture this CUDA setup refuses: launch directly from now on
             graphs.misses[shape_key] = MAX_MISSES
-            warnings.warn(f"sspn_ops: capturing a call's launches as a CUDA graph failed ({exc}); launching them "
-                          "one by one for this shape", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"sspn_ops: capturing a call's launches as a CUDA graph failed ({exc}); launching them "
+                "one by one for this shape",
+                RuntimeWarning,
+                stacklevel=3,
+            )
             launches(stream(like))
             return
     if len(cached) >= MAX_GRAPHS:

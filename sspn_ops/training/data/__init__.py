@@ -8,6 +8,7 @@ Sparse depth is drawn on the fly by a :class:`SparseSampler` (SIFT keypoints, ca
 random; or KITTI's LiDAR), and training sets flip and colour-jitter with :class:`Augmentation`.
 OpenCV and h5py are imported only when a frame is read.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -29,5 +30,14 @@ def build_dataset(kind: str, root: Any, **kwargs: Any) -> DepthFrames:
     return DATASETS[kind](root, **kwargs)
 
 
-__all__ = ["Augmentation", "DATASETS", "DepthFrames", "KittiDepthCompletion", "NYUv2H5", "RGBDFolder", "SAMPLINGS",
-           "SparseSampler", "build_dataset"]
+__all__ = [
+    "Augmentation",
+    "DATASETS",
+    "DepthFrames",
+    "KittiDepthCompletion",
+    "NYUv2H5",
+    "RGBDFolder",
+    "SAMPLINGS",
+    "SparseSampler",
+    "build_dataset",
+]

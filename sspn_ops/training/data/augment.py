@@ -4,6 +4,7 @@ Both draw from a numpy Generator the caller seeds per (seed, epoch, sample), so 
 same whatever the number of DataLoader workers or processes, and a resumed run sees the same
 frames. Sparse depth is sampled before augmenting, so a flip moves the samples with the image.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,8 +31,9 @@ class Augmentation:
         return (np.ascontiguousarray(rgb),) + tuple(np.ascontiguousarray(m) for m in maps)
 
 
-def color_jitter(rng: np.random.Generator, rgb: np.ndarray, brightness: float, contrast: float,
-                 saturation: float) -> np.ndarray:
+def color_jitter(
+    rng: np.random.Generator, rgb: np.ndarray, brightness: float, contrast: float, saturation: float
+) -> np.ndarray:
     """Random brightness, contrast and saturation, in a random order as torchvision does; (H,W,3) in [0, 1]."""
     out = rgb.astype(np.float32, copy=True)
     factors = [rng.uniform(1 - x, 1 + x) if x > 0 else 1.0 for x in (brightness, contrast, saturation)]

@@ -1,6 +1,7 @@
 """A generic folder of RGB images and depth maps: ``root/rgb/*`` and ``root/depth/*`` (integer
 depth images with ``depth_scale`` units per metre, or .npy metres), paired by the last number in
 each file name (``rgb_00050.jpg`` with ``sync_depth_00050.png``), else by sorted order."""
+
 from __future__ import annotations
 
 import os
@@ -35,13 +36,19 @@ class RGBDFolder(DepthFrames):
                 raise FileNotFoundError(f"folder dataset needs {str(root / sub)!r} (root/rgb and root/depth)")
         rgbs, depths = _files(root / "rgb"), _files(root / "depth")
         by_number = {_number(p): p for p in depths}
-        if all(_number(p) is not None for p in rgbs) and len(by_number) == len(depths) and all(_number(p) in by_number for p in rgbs):
+        if (
+            all(_number(p) is not None for p in rgbs)
+            and len(by_number) == len(depths)
+            and all(_number(p) in by_number for p in rgbs)
+        ):
             self.pairs = [(p, by_number[_number(p)]) for p in rgbs]
         elif len(rgbs) == len(depths):
             self.pairs = list(zip(rgbs, depths))
         else:
-            raise ValueError(f"{root}: cannot pair {len(rgbs)} images with {len(depths)} depth maps "
-                             "(neither by the number in their names nor one to one)")
+            raise ValueError(
+                f"{root}: cannot pair {len(rgbs)} images with {len(depths)} depth maps "
+                "(neither by the number in their names nor one to one)"
+            )
         if not self.pairs:
             raise FileNotFoundError(f"no images under {str(root / 'rgb')!r}")
         self.depth_scale = depth_scale
@@ -51,5 +58,7 @@ class RGBDFolder(DepthFrames):
         rgb_path, depth_path = self.pairs[index]
         rgb, gt = read_rgb(rgb_path), read_depth(depth_path, self.depth_scale)
         if gt.shape != rgb.shape[:2]:
-            raise ValueError(f"{depth_path.name} is {gt.shape[1]}x{gt.shape[0]} but {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}")
+            raise ValueError(
+                f"{depth_path.name} is {gt.shape[1]}x{gt.shape[0]} but {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}"
+            )
         return rgb, gt, None

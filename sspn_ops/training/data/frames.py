@@ -5,6 +5,7 @@ uint8, gt (H,W) float32 metres (0 = invalid), lidar (H,W) float32 metres or None
 dict of float32 tensors: ``rgb`` (3,h,w) in [0, 1], ``sparse`` (1,h,w) metres, ``mask`` (1,h,w)
 1 at samples, ``gt`` (1,h,w) metres, and ``index``.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -38,18 +39,26 @@ def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray
 
 class DepthFrames(Dataset):
     """Base class. Args:
-        crop: (h, w) crop, or None for the whole frame; ``crop_at`` "center" or "bottom".
-        size: (h, w) to resize to after cropping (image by area, depth by nearest), or None.
-        sampler: a :class:`SparseSampler` (default: keypoint, 800 points).
-        augment: an :class:`Augmentation` for training, or None (evaluation).
-        seed: with the epoch (:meth:`set_epoch`) and the index, seeds random sampling and augmentation.
-        repeat: the frames are listed this many times per epoch (each copy with its own random
-            points and augmentation), for tiny sets such as an overfitting check.
+    crop: (h, w) crop, or None for the whole frame; ``crop_at`` "center" or "bottom".
+    size: (h, w) to resize to after cropping (image by area, depth by nearest), or None.
+    sampler: a :class:`SparseSampler` (default: keypoint, 800 points).
+    augment: an :class:`Augmentation` for training, or None (evaluation).
+    seed: with the epoch (:meth:`set_epoch`) and the index, seeds random sampling and augmentation.
+    repeat: the frames are listed this many times per epoch (each copy with its own random
+        points and augmentation), for tiny sets such as an overfitting check.
     """
 
-    def __init__(self, *, crop: Optional[tuple[int, int]] = None, crop_at: str = "center",
-                 size: Optional[tuple[int, int]] = None, sampler: Optional[SparseSampler] = None,
-                 augment: Optional[Augmentation] = None, seed: int = 0, repeat: int = 1):
+    def __init__(
+        self,
+        *,
+        crop: Optional[tuple[int, int]] = None,
+        crop_at: str = "center",
+        size: Optional[tuple[int, int]] = None,
+        sampler: Optional[SparseSampler] = None,
+        augment: Optional[Augmentation] = None,
+        seed: int = 0,
+        repeat: int = 1,
+    ):
         if crop_at not in CROPS:
             raise ValueError(f"crop_at must be one of {CROPS}, got {crop_at!r}")
         for name, v in (("crop", crop), ("size", size)):
@@ -79,10 +88,13 @@ class DepthFrames(Dataset):
         if self.crop is not None:
             top, left = crop_box(gt.shape, self.crop, self.crop_at)
             h, w = self.crop
-            rgb, gt = rgb[top:top + h, left:left + w], gt[top:top + h, left:left + w]
-            lidar = None if lidar is None else lidar[top:top + h, left:left + w]
+            rgb, gt = rgb[top : top + h, left : left + w], gt[top : top + h, left : left + w]
+            lidar = None if lidar is None else lidar[top : top + h, left : left + w]
         if self.size is not None:
-            rgb, gt = _resize(np.ascontiguousarray(rgb), self.size, False), _resize(np.ascontiguousarray(gt), self.size, True)
+            rgb, gt = (
+                _resize(np.ascontiguousarray(rgb), self.size, False),
+                _resize(np.ascontiguousarray(gt), self.size, True),
+            )
             lidar = None if lidar is None else _resize(np.ascontiguousarray(lidar), self.size, True)
         return np.ascontiguousarray(rgb), np.ascontiguousarray(gt, dtype=np.float32), lidar
 

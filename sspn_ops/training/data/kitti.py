@@ -9,6 +9,7 @@ Two layouts are read:
   ``data_depth_velodyne/<split>/<drive>/proj_depth/velodyne_raw/image_0X/<frame>.png`` and the
   images from KITTI raw, ``<rgb_root>/<date>/<drive>/image_0X/data/<frame>.png`` (or without the date).
 """
+
 from __future__ import annotations
 
 import os
@@ -27,9 +28,16 @@ class KittiDepthCompletion(DepthFrames):
     data_depth_velodyne), ``split`` ("train" or "val", the training tree only), ``rgb_root``
     (KITTI raw; default ``root/raw``); sampling defaults to the LiDAR scan."""
 
-    def __init__(self, root: Union[str, os.PathLike], *, split: str = "train",
-                 rgb_root: Optional[Union[str, os.PathLike]] = None, crop: Optional[tuple[int, int]] = KITTI_CROP,
-                 sampler: Optional[SparseSampler] = None, **kwargs):
+    def __init__(
+        self,
+        root: Union[str, os.PathLike],
+        *,
+        split: str = "train",
+        rgb_root: Optional[Union[str, os.PathLike]] = None,
+        crop: Optional[tuple[int, int]] = KITTI_CROP,
+        sampler: Optional[SparseSampler] = None,
+        **kwargs,
+    ):
         super().__init__(crop=crop, crop_at="bottom", sampler=sampler or SparseSampler("lidar"), **kwargs)
         root = Path(root)
         if not root.is_dir():
@@ -37,20 +45,30 @@ class KittiDepthCompletion(DepthFrames):
         self.triples: list[tuple[Path, Path, Path]] = []
         if (root / "groundtruth_depth").is_dir():
             for gt in sorted((root / "groundtruth_depth").glob("*.png")):
-                self.triples.append((root / "image" / gt.name.replace("_groundtruth_depth_", "_image_", 1),
-                                     root / "velodyne_raw" / gt.name.replace("_groundtruth_depth_", "_velodyne_raw_", 1), gt))
+                self.triples.append(
+                    (
+                        root / "image" / gt.name.replace("_groundtruth_depth_", "_image_", 1),
+                        root / "velodyne_raw" / gt.name.replace("_groundtruth_depth_", "_velodyne_raw_", 1),
+                        gt,
+                    )
+                )
         else:
             rgb_root = Path(rgb_root) if rgb_root is not None else root / "raw"
             annotated = root / "data_depth_annotated" / split
             for gt in sorted(annotated.glob("*/proj_depth/groundtruth/image_0[23]/*.png")):
                 drive, cam = gt.parts[-5], gt.parts[-2]
                 lidar = root / "data_depth_velodyne" / split / drive / "proj_depth" / "velodyne_raw" / cam / gt.name
-                candidates = [rgb_root / drive[:10] / drive / cam / "data" / gt.name, rgb_root / drive / cam / "data" / gt.name]
+                candidates = [
+                    rgb_root / drive[:10] / drive / cam / "data" / gt.name,
+                    rgb_root / drive / cam / "data" / gt.name,
+                ]
                 rgb = next((c for c in candidates if c.is_file()), candidates[0])
                 self.triples.append((rgb, lidar, gt))
         if not self.triples:
-            raise FileNotFoundError(f"no KITTI depth-completion frames under {str(root)!r}: expected groundtruth_depth/ "
-                                    f"(selection layout) or data_depth_annotated/{split}/*/proj_depth/groundtruth/")
+            raise FileNotFoundError(
+                f"no KITTI depth-completion frames under {str(root)!r}: expected groundtruth_depth/ "
+                f"(selection layout) or data_depth_annotated/{split}/*/proj_depth/groundtruth/"
+            )
         self.names = [str(t[2]) for t in self.triples]
 
     def load(self, index: int):
@@ -60,5 +78,7 @@ class KittiDepthCompletion(DepthFrames):
         lidar = read_depth(lidar_path, 256.0) if lidar_path.is_file() else None
         for name, m in (("groundtruth", gt), ("velodyne_raw", lidar)):
             if m is not None and m.shape != rgb.shape[:2]:
-                raise ValueError(f"{gt_path.name}: {name} is {m.shape[1]}x{m.shape[0]} but the image {rgb.shape[1]}x{rgb.shape[0]}")
+                raise ValueError(
+                    f"{gt_path.name}: {name} is {m.shape[1]}x{m.shape[0]} but the image {rgb.shape[1]}x{rgb.shape[0]}"
+                )
         return rgb, gt, lidar

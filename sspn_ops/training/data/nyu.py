@@ -1,6 +1,7 @@
 """NYUv2 in the sparse-to-dense h5 layout (Ma & Karaman): one .h5 per frame with ``rgb``
 (3,H,W) uint8 and ``depth`` (H,W) float metres; centre-cropped to 448x608 as the paper does.
 h5py is imported lazily."""
+
 from __future__ import annotations
 
 import os
@@ -18,7 +19,9 @@ def _h5py():
     try:
         import h5py
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("reading NYUv2 .h5 files needs h5py: pip install h5py (or pip install 'sspn_ops[train]')") from exc
+        raise ImportError(
+            "reading NYUv2 .h5 files needs h5py: pip install h5py (or pip install 'sspn_ops[train]')"
+        ) from exc
     return h5py
 
 
@@ -26,8 +29,13 @@ class NYUv2H5(DepthFrames):
     """Args: ``root``, a folder searched recursively for ``*.h5`` (e.g. ``nyudepthv2/train``), or
     a list of .h5 files; the rest as :class:`DepthFrames` (crop defaults to 448x608, centred)."""
 
-    def __init__(self, root: Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]], *,
-                 crop: Optional[tuple[int, int]] = NYU_CROP, **kwargs):
+    def __init__(
+        self,
+        root: Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]],
+        *,
+        crop: Optional[tuple[int, int]] = NYU_CROP,
+        **kwargs,
+    ):
         super().__init__(crop=crop, crop_at="center", **kwargs)
         if isinstance(root, (str, os.PathLike)):
             p = Path(root)
@@ -54,6 +62,8 @@ class NYUv2H5(DepthFrames):
             rgb = np.asarray(f["rgb"])
             depth = np.asarray(f["depth"], dtype=np.float32)
         if rgb.ndim != 3 or rgb.shape[0] != 3 or rgb.shape[1:] != depth.shape:
-            raise ValueError(f"{self.files[index]}: expected rgb (3,H,W) and depth (H,W), got {rgb.shape} and {depth.shape}")
+            raise ValueError(
+                f"{self.files[index]}: expected rgb (3,H,W) and depth (H,W), got {rgb.shape} and {depth.shape}"
+            )
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
         return np.ascontiguousarray(rgb.transpose(1, 2, 0)).astype(np.uint8), depth, None

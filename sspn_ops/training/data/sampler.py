@@ -8,6 +8,7 @@
   epoch in training, fixed ones (the sample's index as the seed) in evaluation. Cheap, not cached.
 - ``lidar``: the frame's own sparse map (KITTI's velodyne_raw).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -25,8 +26,9 @@ SAMPLINGS = ("keypoint", "random", "lidar")
 class SparseSampler:
     """Draws sparse depth from a frame. ``points`` caps the number of samples (800 as the paper)."""
 
-    def __init__(self, sampling: str = "keypoint", points: int = 800, *,
-                 cache_dir: Optional[Union[str, os.PathLike]] = None):
+    def __init__(
+        self, sampling: str = "keypoint", points: int = 800, *, cache_dir: Optional[Union[str, os.PathLike]] = None
+    ):
         if sampling not in SAMPLINGS:
             raise ValueError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
         if isinstance(points, bool) or not isinstance(points, int) or points < 1:
@@ -36,22 +38,26 @@ class SparseSampler:
         self._memory: dict[str, np.ndarray] = {}
         self.detections = 0  # SIFT runs (cache misses), for tests and logs
 
-    def __call__(self, rgb: np.ndarray, gt: np.ndarray, *, key: str, seed: tuple[int, ...],
-                 lidar: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(
+        self, rgb: np.ndarray, gt: np.ndarray, *, key: str, seed: tuple[int, ...], lidar: Optional[np.ndarray] = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """rgb (H,W,3) uint8, gt (H,W) metres -> (sparse, mask), both (H,W) float32.
 
         ``key`` names the frame and its crop (for the cache); ``seed`` seeds random sampling.
         """
         if self.sampling == "lidar":
             if lidar is None:
-                raise ValueError("sampling 'lidar' needs a dataset with its own sparse depth (KITTI velodyne_raw); "
-                                 "use 'keypoint' or 'random'")
+                raise ValueError(
+                    "sampling 'lidar' needs a dataset with its own sparse depth (KITTI velodyne_raw); "
+                    "use 'keypoint' or 'random'"
+                )
             mask = (lidar > 0).astype(np.float32)
             return (lidar * mask).astype(np.float32), mask
         valid = gt > 0
         if self.sampling == "random":
-            points = uniform_points(gt.shape, self.points, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]),
-                                    mask=valid)
+            points = uniform_points(
+                gt.shape, self.points, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]), mask=valid
+            )
         else:
             points = self._keypoints(rgb, valid, key)
         return sparse_from_depth(gt, points)
