@@ -19,19 +19,16 @@ from torch import Tensor
 
 from ...spec.contract import check_deformable_call
 from ..custom_op import DEFORMABLE, or_empty, register
-from .launcher import IMPORT_ERROR, Context, FirstCall, context, stream
+from .launcher import IMPORT_ERROR, Context, FirstCall, check_int32, context, stream
 
 KERNELS = "deformable_kernels"
 
 
-def check_int32(x: Tensor, k: int, iterations: int) -> None:
+def _largest(x: Tensor, k: int, iterations: int) -> int:
+    """Elements of the largest buffer: the sampling list (4 corners of k*k samples per pixel) or
+    the saved states (inputs and outputs of every step)."""
     B, C, H, W = x.shape
-    largest = max(4 * B * H * W * k * k, 2 * max(iterations, 1) * x.numel())
-    if largest >= 2**31:
-        raise ValueError(
-            f"the warp backend indexes with 32-bit offsets; this call needs {largest} entries "
-            f"(x {tuple(x.shape)}, kernel_size {k}, {iterations} iterations): split the batch"
-        )
+    return max(4 * B * H * W * k * k, 2 * max(iterations, 1) * x.numel())
 
 
 def _mode(sparse, inject: str):
@@ -43,8 +40,8 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
+    check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")  # before allocating
     states = x.new_empty((2, T, *x.shape)) if save_states else None
-    check_int32(x, kernel_size, T)
     ctx = context(x, KERNELS, (kernel_size,))
     first = FirstCall(ctx)
     st = stream(x)
@@ -139,7 +136,7 @@ def _backward(
     ga, go = torch.zeros_like(affinity), torch.zeros_like(offset)
     gs = None if sparse is None else torch.zeros_like(sparse)
     gsw = None if sparse_weight is None else torch.zeros_like(sparse_weight)
-    check_int32(x, kernel_size, T)
+    check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")
     ctx = context(x, KERNELS, (kernel_size,))
     first = FirstCall(ctx)
     g = dict(

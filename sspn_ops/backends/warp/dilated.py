@@ -18,7 +18,7 @@ from torch import Tensor
 
 from ...spec.contract import check_dilated_call
 from ..custom_op import DILATED, address, empty_like_or_none, or_empty, register
-from .launcher import IMPORT_ERROR, FirstCall, context, first_call_seconds, run_chain
+from .launcher import IMPORT_ERROR, FirstCall, check_int32, context, first_call_seconds, run_chain
 
 KERNELS = "dilated_kernels"
 
@@ -33,16 +33,6 @@ def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple
         int(center == "current"),
         int(confidence is not None),
     )
-
-
-def check_int32(x: Tensor, affinity: Tensor, iterations: int) -> None:
-    """The kernels index with 32-bit offsets: every buffer must hold fewer than 2**31 elements."""
-    largest = max(x.numel() * max(iterations, 1), affinity.numel())
-    if largest >= 2**31:
-        raise ValueError(
-            f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} "
-            f"elements (x {tuple(x.shape)}, {iterations} iterations): split the batch"
-        )
 
 
 def _forward(
@@ -63,9 +53,9 @@ def _forward(
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
+    check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)  # before allocating
     out = torch.empty_like(x)
     states = x.new_empty((T, *x.shape)) if save_states else None
-    check_int32(x, affinity, T)
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
@@ -153,7 +143,7 @@ def _backward(
     gq = empty_like_or_none(confidence)
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
-    check_int32(x, affinity, T)
+    check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)

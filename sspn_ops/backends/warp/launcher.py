@@ -97,6 +97,16 @@ class Context:
         rec.launch(stream)
 
 
+def check_int32(largest: int, x: Tensor, iterations: int, what: str = "") -> None:
+    """The kernels index flat arrays with 32-bit offsets: `largest`, the element count of the
+    largest buffer a call touches, must be below 2**31 (`what` adds the call's other sizes)."""
+    if largest >= 2**31:
+        raise ValueError(
+            f"the warp backend indexes with 32-bit offsets; this call needs a buffer of {largest} elements "
+            f"(x {tuple(x.shape)}{what}, {iterations} iterations): split the batch"
+        )
+
+
 def context(like: Tensor, module: str, config: tuple) -> Context:
     """The cached Context for `like`'s dtype and device (one dict read after the first call)."""
     key = (like.dtype, like.device, module, config)
