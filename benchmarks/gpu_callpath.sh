@@ -12,7 +12,9 @@ mkdir -p "$OUT"
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)" | tee -a "$OUT/gpu.txt"
-if [ ! -f sspn_ops/_C*.so ] || [ setup.py -nt "$(ls sspn_ops/_C*.so | head -1)" ] || [ python/bindings.cpp -nt "$(ls sspn_ops/_C*.so | head -1)" ]; then
+# (Re)build the extension in place when it is missing or older than any of its sources.
+so="$(ls sspn_ops/backends/cpu/_C*.so 2>/dev/null | head -1)"
+if [ -z "$so" ] || [ -n "$(find setup.py csrc python -type f -newer "$so" | head -1)" ]; then
   python3 setup.py -q build_ext --inplace -j 8 > "$OUT/build.log" 2>&1 || { tail -20 "$OUT/build.log"; exit 1; }
 fi
 stage() {  # stage NAME SECONDS COMMAND...
