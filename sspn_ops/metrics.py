@@ -13,6 +13,15 @@ For prediction p and ground truth g (metres), over the N valid pixels of each im
 
 A prediction <= 0 counts as a ratio of infinity for δτ (it is never within any τ), and its
 inverse depth is taken as 0 for iRMSE/iMAE (KITTI's devkit clamps the same way).
+Each metric is computed per image and then averaged over images, as KITTI's devkit
+(``evaluate_depth.cpp``) does; its depth errors are in metres and its inverse-depth errors in
+1/m, which the benchmark reports ×1000 (mm, 1/km): 1/(depth in km) = 1000/(depth in metres).
+
+Tables: each dataset's literature reports its own columns in its own order, :data:`TABLES`
+holds them (one definition for ``sspn-ops eval``, ``train``, ``complete --gt`` and ``demo``):
+
+    nyu     RMSE m, MAE m, REL, δ1.02, δ1.05, δ1.10, δ1.25, δ1.25², δ1.25³ (%)
+    kitti   RMSE mm, MAE mm, iRMSE 1/km, iMAE 1/km, REL
 """
 
 from __future__ import annotations
@@ -41,7 +50,32 @@ LABELS = {
     "imae": "iMAE 1/km",
 }
 
+#: Columns of each dataset's table, in the order its papers print them.
+TABLES: dict[str, tuple[str, ...]] = {
+    "nyu": ("rmse", "mae", "rel", "d102", "d105", "d110", "d125", "d125_2", "d125_3"),
+    "kitti": ("rmse_mm", "mae_mm", "irmse", "imae", "rel"),
+}
+#: Decimals printed per metric (δ and anything not listed: 1).
+DECIMALS = {"rmse": 3, "mae": 3, "rel": 3, "rmse_mm": 1, "mae_mm": 1, "irmse": 2, "imae": 2}
+#: Units per metre of KITTI's uint16 depth PNGs: a depth file at this scale is KITTI data.
+KITTI_DEPTH_SCALE = 256.0
+
 ArrayLike = Union[Tensor, np.ndarray]
+
+
+def check_table(table: str) -> str:
+    """``table`` if it names one of :data:`TABLES`, else a ValueError naming the choices."""
+    if table not in TABLES:
+        raise ValueError(f"metrics table must be one of {', '.join(TABLES)}, got {table!r}")
+    return table
+
+
+def table_for_depth_scale(depth_scale: Optional[float], explicit: Optional[str] = None) -> str:
+    """The table for depth files of ``depth_scale`` units per metre: ``explicit`` if given, else
+    kitti for KITTI's 256, nyu otherwise."""
+    if explicit is not None:
+        return check_table(explicit)
+    return "kitti" if depth_scale == KITTI_DEPTH_SCALE else "nyu"
 
 
 def _as_batch(name: str, value: ArrayLike) -> Tensor:
@@ -60,13 +94,19 @@ def _as_batch(name: str, value: ArrayLike) -> Tensor:
 
 
 def depth_metrics(
-    pred: ArrayLike, gt: ArrayLike, mask: Optional[ArrayLike] = None, *, reduce: bool = True
+    pred: ArrayLike,
+    gt: ArrayLike,
+    mask: Optional[ArrayLike] = None,
+    *,
+    reduce: bool = True,
+    max_depth: Optional[float] = None,
 ) -> dict[str, Union[float, Tensor]]:
     """Computes every metric of the module docstring.
 
     Args:
         pred, gt: (H,W), (B,H,W) or (B,1,H,W) depth in metres (tensors or arrays, same shape).
         mask: optional, same shape; pixels where it is 0 are left out.
+        max_depth: metres; ground truth beyond it is left out too (a protocol's cap), None: no cap.
         reduce: True averages the per-image values over the batch and returns floats;
             False returns a (B,) float64 tensor per metric.
 
@@ -83,6 +123,10 @@ def depth_metrics(
         if m.shape != g.shape:
             raise ValueError(f"mask must have gt's shape {tuple(gt.shape)}, got {tuple(mask.shape)}")
         valid &= m != 0
+    if max_depth is not None:
+        if not (isinstance(max_depth, (int, float)) and max_depth > 0):
+            raise ValueError(f"max_depth must be a positive number of metres or None, got {max_depth!r}")
+        valid &= g <= max_depth
     v = valid.to(torch.float64)
     n = v.flatten(1).sum(1)
     safe_g = torch.where(valid, g, torch.ones_like(g))
@@ -114,24 +158,38 @@ def depth_metrics(
     return {k: float(val.mean()) for k, val in out.items()}
 
 
+def format_value(name: str, value: float) -> str:
+    """One metric as the tables print it (:data:`DECIMALS`)."""
+    return f"{value:.{DECIMALS.get(name, 1)}f}"
+
+
 def format_metrics_table(
     rows: dict[str, dict[str, float]],
-    names: tuple[str, ...] = ("rel", "rmse", "mae", "d102", "d105", "d110", "d125"),
+    names: Optional[tuple[str, ...]] = None,
     extra: Optional[dict[str, dict[str, str]]] = None,
+    *,
+    table: Optional[str] = None,
 ) -> str:
-    """Formats ``{row label: metrics}`` (and optional extra string columns) as a plain-text table."""
+    """Formats ``{row label: metrics}`` (and optional extra string columns) as a plain-text table.
+
+    The columns are ``names`` if given, else those of ``table`` (:data:`TABLES`, default nyu).
+    """
+    if names is None:
+        names = TABLES[check_table(table or "nyu")]
     extra = extra or {}
     extra_cols = list(dict.fromkeys(c for e in extra.values() for c in e))
     header = ["method"] + [LABELS[n] for n in names] + extra_cols
     body = []
     for label, m in rows.items():
-        cells = [label]
-        for n in names:
-            val = m[n]
-            cells.append(f"{val:.3f}" if n in ("rel", "rmse", "mae") else f"{val:.1f}")
+        cells = [label] + [format_value(n, m[n]) for n in names]
         cells += [extra.get(label, {}).get(c, "") for c in extra_cols]
         body.append(cells)
     widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header] + body]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def format_metrics_line(metrics: dict[str, float], table: str = "nyu") -> str:
+    """``table``'s columns on one line: ``RMSE m 0.123, MAE m 0.045, ...`` (training logs)."""
+    return ", ".join(f"{LABELS[n]} {format_value(n, metrics[n])}" for n in TABLES[check_table(table)])

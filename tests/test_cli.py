@@ -143,7 +143,7 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
     assert png.dtype == np.uint16 and png.shape == depth.shape and npy.shape == depth.shape
     np.testing.assert_allclose(png / 1000.0, npy, atol=6e-4)
     assert cv2.imread(str(tmp_path / "dense_preview.png")).shape == (96, 128, 3)
-    rel = float(text.split("multigrid")[1].split()[0])
+    rel = float(text.split("multigrid")[1].split()[2])  # the NYU table: RMSE, MAE, REL, ...
     assert rel < 0.15
     # a sparse depth image with the KITTI scale, .npy output only
     sp = np.zeros_like(depth)
@@ -231,9 +231,9 @@ def test_demo_default_scene(tmp_path):
     cspn = next(v for k, v in lines.items() if k.startswith("CSPN schedule"))
     mg = next(v for k, v in lines.items() if k.startswith("multigrid"))
     rel_cspn, rel_mg = (
-        float(cspn[5]),
-        float(mg[6]),
-    )  # "CSPN schedule: 24 it, d=1  REL ..." / "multigrid: 5 levels x 20 it  REL"
+        float(cspn[7]),
+        float(mg[8]),
+    )  # "CSPN schedule: 24 it, d=1  RMSE MAE REL ..." / "multigrid: 5 levels x 20 it  RMSE MAE REL"
     assert rel_mg < 0.1 < rel_cspn
     assert (tmp_path / "sspn_demo.png").stat().st_size > 10_000
     assert "wrote sspn_demo.png" in result.stdout

@@ -15,6 +15,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..completion import core as comp
+from ..metrics import TABLES
 
 DEFAULT_DEMO_FIGURE = "sspn_demo.png"
 DEFAULT_RF_FIGURE = "sspn_receptive_field.png"
@@ -97,6 +98,9 @@ def add_completion_commands(sub) -> None:
     c.add_argument("--out-scale", default="1000", help="units per metre of the 16-bit PNG output (default 1000: mm)")
     c.add_argument("--gt", help="ground-truth depth file (same formats and --depth-scale): print the metrics")
     c.add_argument(
+        "--metrics", choices=tuple(TABLES), help="table for --gt (default: kitti if --depth-scale is kitti, else nyu)"
+    )
+    c.add_argument(
         "--checkpoint",
         help="a checkpoint of `sspn-ops train`: complete with that trained model instead "
         "of the training-free default (on --device; the other schedule options "
@@ -118,6 +122,9 @@ def add_completion_commands(sub) -> None:
     d.add_argument("--points", type=int, default=800, help="at most this many keypoints (default 800, as the paper)")
     d.add_argument(
         "--sampler", choices=("sift", "fast", "uniform"), default="sift", help="where depth is known (default sift)"
+    )
+    d.add_argument(
+        "--metrics", choices=tuple(TABLES), help="table (default: kitti if --depth-scale is kitti, else nyu)"
     )
     d.add_argument("--repeat", type=int, default=3, help="timed runs per method, median reported (default 3)")
     d.add_argument("--out", default=DEFAULT_DEMO_FIGURE, help=f"figure path (default ./{DEFAULT_DEMO_FIGURE})")
@@ -156,7 +163,7 @@ def _check_out_dir(path: Path, option: str) -> None:
 def _complete(args: argparse.Namespace) -> int:
     from ..completion.depth_io import parse_depth_scale, read_depth, read_rgb, read_sparse, write_depth_png
     from ..completion.figures import depth_preview
-    from ..metrics import depth_metrics, format_metrics_table
+    from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
 
     scale = parse_depth_scale(args.depth_scale)
     out_scale = parse_depth_scale(args.out_scale)
@@ -200,12 +207,8 @@ def _complete(args: argparse.Namespace) -> int:
     for p in written:
         print(f"wrote {p}")
     if gt is not None:
-        print(
-            format_metrics_table(
-                {method: depth_metrics(dense, gt)},
-                names=("rel", "rmse", "mae", "d102", "d105", "d110", "d125", "rmse_mm", "irmse"),
-            )
-        )
+        table = table_for_depth_scale(scale, args.metrics)
+        print(format_metrics_table({method: depth_metrics(dense, gt)}, table=table))
     return 0
 
 
@@ -233,10 +236,10 @@ def _demo(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from ..completion.depth_io import read_depth, read_rgb
+    from ..completion.depth_io import parse_depth_scale, read_depth, read_rgb
     from ..completion.figures import comparison_figure
     from ..completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
-    from ..metrics import depth_metrics, format_metrics_table
+    from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
 
     if (args.rgb is None) != (args.depth is None):
         raise ValueError("--rgb and --depth go together (a real frame and its ground truth); give both or neither")
@@ -296,7 +299,8 @@ def _demo(args: argparse.Namespace) -> int:
         results.append((label, dense, depth_metrics(dense, gt)))
         times[label] = {"ms": f"{np.median(runs) * 1000:.0f}"}
     bar.close()
-    print(format_metrics_table({label: m for label, _, m in results}, extra=times))
+    table = table_for_depth_scale(parse_depth_scale(args.depth_scale) if args.rgb else None, args.metrics)
+    print(format_metrics_table({label: m for label, _, m in results}, extra=times, table=table))
     comparison_figure(
         out,
         rgb,
