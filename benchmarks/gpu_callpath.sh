@@ -4,6 +4,7 @@
 #   bash benchmarks/gpu_callpath.sh host bench_sspn bench_cspn     # call cost, first call, eager/graph/compiled
 #   bash benchmarks/gpu_callpath.sh tests deformable train_profile # CUDA tests, NLSPN-18, training-step share
 #   bash benchmarks/gpu_callpath.sh levels profile                 # per-scale steps and launch variants, kernels
+#   bash benchmarks/gpu_callpath.sh ncu                            # bandwidth of every kernel (Nsight Compute)
 # Logs under $OUT (one file per stage); each stage has its own time limit so that one slow stage
 # cannot cost the others.
 set -uo pipefail
@@ -25,7 +26,7 @@ stage() {  # stage NAME SECONDS COMMAND...
   grep -v -e Warning -e warn -e "^Module" "$OUT/$name.txt" | tail -40
   [ $rc -eq 0 ] || echo "!! $name exited with $rc"
 }
-[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels profile)"; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels profile ncu)"; exit 2; }
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
@@ -38,6 +39,11 @@ for name in "$@"; do
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
     levels) stage levels 200 python3 benchmarks/step_levels.py --variants 256x4,256x2p2,256x4p2,256x2p4 ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
+    # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward
+    # (Nsight Compute; summarised per kernel and scale by benchmarks/ncu_summary.py on this machine).
+    ncu) stage ncu 300 ncu --clock-control none --csv --page raw --print-units base -k 'regex:(forward_step|backward_step|accumulate|confidence_grad|centre_weight|apply_confidence)' \
+        --metrics gpu__time_duration.sum,dram__bytes_read.sum,dram__bytes_write.sum,lts__t_bytes.sum,launch__grid_size \
+        --launch-skip 240 --launch-count 80 python3 benchmarks/profile_gpu.py --runs 1 --impl warp --mode forward+backward ;;
     *) echo "unknown stage $name"; exit 2 ;;
   esac
 done
