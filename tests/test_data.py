@@ -1,5 +1,6 @@
 """Data loaders on small files written here: NYUv2 h5, KITTI folders (both layouts), a generic folder."""
 
+
 import numpy as np
 import pytest
 import torch
@@ -133,7 +134,7 @@ def test_kitti_selection_layout_bottom_crop_and_lidar(tmp_path):
         _png16(root / "velodyne_raw" / f"{drive}_velodyne_raw_{frame}_image_02.png", lidar)
         _png16(root / "groundtruth_depth" / f"{drive}_groundtruth_depth_{frame}_image_02.png", gt)
     ds = KittiDepthCompletion(root, crop=(24, 80))
-    assert len(ds) == 2
+    assert len(ds) == 2 and ds.split == "val_selection_cropped"
     item = ds[0]
     assert item["gt"].shape == (1, 24, 80)
     # bottom crop: rows 16..39, centred columns 10..89; uint16/256 quantisation
@@ -144,20 +145,130 @@ def test_kitti_selection_layout_bottom_crop_and_lidar(tmp_path):
     assert rnd["mask"].sum() == 20
 
 
-def test_kitti_training_tree(tmp_path):
-    H, W = 40, 100
-    drive = "2011_09_26_drive_0001_sync"
+DRIVES = {"train": "2011_09_26_drive_0001_sync", "val": "2011_09_26_drive_0002_sync"}
+
+
+def _kitti_tree(root, rgb_root, *, merged=False, H=40, W=100):
+    """A two-split annotated tree; each split's ground truth has its own offset (train +0 m,
+    val +5 m) and each drive's image its own seed, so a test sees which files were read."""
+    for k, (split, drive) in enumerate(DRIVES.items()):
+        gt = ramp_depth(H, W) + 5 * k
+        for frame in ("0000000005", "0000000006"):
+            for cam in ("image_02", "image_03"):
+                if merged:
+                    base = root / split / drive / "proj_depth"
+                    gt_dir, lidar_dir = base / "groundtruth" / cam, base / "velodyne_raw" / cam
+                else:
+                    gt_dir = root / "data_depth_annotated" / split / drive / "proj_depth/groundtruth" / cam
+                    lidar_dir = root / "data_depth_velodyne" / split / drive / "proj_depth/velodyne_raw" / cam
+                _png16(gt_dir / f"{frame}.png", gt)
+                _png16(lidar_dir / f"{frame}.png", gt * (gt > 1.3 + 5 * k))
+                _rgb(rgb_root / drive[:10] / drive / cam / "data" / f"{frame}.png", textured(H, W, k))
+
+
+@pytest.mark.parametrize("merged", [False, True], ids=["annotated+velodyne", "merged tree"])
+@pytest.mark.parametrize("split", ["train", "val"])
+def test_kitti_tree_splits_and_rgb_root(tmp_path, merged, split):
+    _kitti_tree(tmp_path / "kitti_depth", tmp_path / "kitti_raw", merged=merged)
+    ds = KittiDepthCompletion(tmp_path / "kitti_depth", split=split, rgb_root=tmp_path / "kitti_raw", crop=(24, 80))
+    k = list(DRIVES).index(split)
+    assert len(ds) == 4 and ds.split == split  # 2 frames x 2 cameras of the split's drive only
+    item = ds[0]
+    assert item["rgb"].shape == (3, 24, 80)
+    assert abs(item["gt"][0, 0, 0].item() - (1 + 16 / 100 + 10 / 10000 + 5 * k)) < 1 / 256  # bottom crop
+    want = torch.from_numpy(textured(40, 100, k)[16:40, 10:90].transpose(2, 0, 1) / 255.0).float()
+    assert torch.allclose(item["rgb"], want)  # the image came from rgb_root
+    assert [ds.prediction_name(i) for i in range(len(ds))] == [
+        f"{DRIVES[split]}/{cam}/{frame}.png"
+        for cam in ("image_02", "image_03")
+        for frame in ("0000000005", "0000000006")
+    ]
+    assert ds.prediction_scale == 256.0
+
+
+def test_kitti_tree_default_rgb_root_and_errors(tmp_path):
+    _kitti_tree(tmp_path, tmp_path / "raw")
+    ds = build_dataset("kitti", tmp_path, crop=(24, 80))  # split train, images under ROOT/raw
+    assert ds.split == "train" and len(ds) == 4
+    with pytest.raises(FileNotFoundError, match=r"KITTI image not found: .*--rgb-root"):
+        KittiDepthCompletion(tmp_path, split="val", rgb_root=tmp_path / "elsewhere")
+    with pytest.raises(FileNotFoundError, match=r"no KITTI val_selection_cropped frames under .*groundtruth_depth/"):
+        KittiDepthCompletion(tmp_path, split="val_selection_cropped")
+    with pytest.raises(
+        ValueError, match=r"KITTI split must be one of train, val, val_selection_cropped, test, got 'eval'"
+    ):
+        KittiDepthCompletion(tmp_path, split="eval")
+    with pytest.raises(FileNotFoundError, match=r"no KITTI train frames .*data_depth_annotated/train/"):
+        KittiDepthCompletion(tmp_path / "raw", split="train")
+
+
+def _kitti_selection(root, *, test=False, H=40, W=100):
+    drive = "2011_09_26_drive_0002_sync"
     gt = ramp_depth(H, W)
-    _png16(tmp_path / "data_depth_annotated/train" / drive / "proj_depth/groundtruth/image_02/0000000005.png", gt)
-    _png16(
-        tmp_path / "data_depth_velodyne/train" / drive / "proj_depth/velodyne_raw/image_02/0000000005.png",
-        gt * (gt > 1.3),
+    lidar = np.zeros_like(gt)
+    lidar[::7, ::5] = gt[::7, ::5]
+    names = []
+    for i, frame in enumerate(("0000000005", "0000000006")):
+        if test:
+            name = f"{i:010d}.png"
+            _rgb(root / "image" / name, textured(H, W))
+            _png16(root / "velodyne_raw" / name, lidar)
+        else:
+            _rgb(root / "image" / f"{drive}_image_{frame}_image_02.png", textured(H, W))
+            name = f"{drive}_velodyne_raw_{frame}_image_02.png"
+            _png16(root / "velodyne_raw" / name, lidar)
+            _png16(root / "groundtruth_depth" / f"{drive}_groundtruth_depth_{frame}_image_02.png", gt)
+        names.append(name)
+    return gt, lidar, names
+
+
+@pytest.mark.parametrize("root", [".", "depth_selection", "depth_selection/val_selection_cropped"])
+def test_kitti_val_selection_found_from_each_root(tmp_path, root):
+    _, _, names = _kitti_selection(tmp_path / "depth_selection" / "val_selection_cropped")
+    root = tmp_path / root
+    from sspn_ops.training.data.kitti import default_split
+
+    assert default_split(root, training=False) == "val_selection_cropped"
+    ds = KittiDepthCompletion(root, split="val_selection_cropped", crop=None)
+    assert len(ds) == 2 and ds[0]["gt"].shape == (1, 40, 100)
+    assert [ds.prediction_name(i) for i in range(2)] == names  # the LiDAR inputs' names
+
+
+def test_kitti_test_split_has_no_ground_truth(tmp_path):
+    _, lidar, names = _kitti_selection(tmp_path / "depth_selection" / "test_depth_completion_anonymous", test=True)
+    ds = KittiDepthCompletion(tmp_path, split="test", crop=None)
+    item = ds[1]
+    assert item["gt"].abs().sum() == 0 and item["mask"].sum() == (lidar > 0).sum()
+    assert [ds.prediction_name(i) for i in range(2)] == names == ["0000000000.png", "0000000001.png"]
+
+
+def test_resize_first_then_crop(nyu_files):
+    # 60x80 -> 30x40 (nearest: pixel (i, j) of the original's (2i, 2j)) -> centre 20x24 at rows 5.., cols 8..
+    ds = NYUv2H5(nyu_files, size=(30, 40), resize_first=True, crop=(20, 24), sampler=SparseSampler("random", 10))
+    gt = ds[0]["gt"][0]
+    assert gt.shape == (20, 24)
+    assert gt[0, 0].item() == pytest.approx(1 + 10 / 100 + 16 / 10000)
+    assert gt[1, 1].item() == pytest.approx(1 + 12 / 100 + 18 / 10000)
+    assert NYUv2H5(nyu_files, size=(30, 40), crop=(20, 24), sampler=SparseSampler("random", 10))[0]["gt"].shape == (
+        1,
+        30,
+        40,
     )
-    _rgb(tmp_path / "raw/2011_09_26" / drive / "image_02/data/0000000005.png", textured(H, W))
-    ds = build_dataset("kitti", tmp_path, crop=(24, 80))
-    assert len(ds) == 1 and ds[0]["rgb"].shape == (3, 24, 80)
-    with pytest.raises(FileNotFoundError, match="no KITTI depth-completion frames"):
-        KittiDepthCompletion(tmp_path, split="val")
+
+
+def test_nyu_prediction_names_keep_the_scene_folders(tmp_path, nyu_files):
+    other = tmp_path / "nyu" / "kitchen" / "00000.h5"
+    other.parent.mkdir()
+    other.write_bytes((nyu_files / "scene" / "00000.h5").read_bytes())
+    ds = NYUv2H5(nyu_files, crop=(40, 48))
+    assert [ds.prediction_name(i) for i in range(len(ds))] == [
+        "kitchen/00000.npy",
+        "scene/00000.npy",
+        "scene/00001.npy",
+        "scene/00002.npy",
+    ]
+    assert ds.prediction_scale is None
+    assert NYUv2H5([nyu_files / "scene" / "00001.h5"]).prediction_name(0) == "00001.npy"
 
 
 def test_folder_pairs_by_number(tmp_path):
@@ -187,6 +298,21 @@ def test_bad_arguments(tmp_path, nyu_files):
         build_dataset("scannet", tmp_path)
     with pytest.raises(ValueError, match="crop must be"):
         NYUv2H5(nyu_files, crop=(40,))
+
+
+def test_real_nyu_frames_under_the_nlspn_protocol(real_data):
+    from sspn_ops.training.protocol import resolve
+
+    files = sorted(real_data.rglob("derived_h5/*.h5"))
+    if not files:
+        pytest.skip("no derived_h5 frames")
+    v = resolve({}, protocol="nlspn").values
+    ds = NYUv2H5(
+        files, crop=v["crop"], size=v["size"], resize_first=v["resize_first"], sampler=SparseSampler("random", 500)
+    )
+    item = ds[0]  # 480x640 -> 240x320 -> 228x304
+    assert item["rgb"].shape == (3, 228, 304) and item["gt"].shape == (1, 228, 304)
+    assert item["mask"].sum() == 500
 
 
 def test_real_nyu_frames_load(real_data):

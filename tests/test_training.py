@@ -355,3 +355,79 @@ def test_overfits_real_nyu_frames(real_data, tmp_path):
     print("overfit losses", [round(v, 3) for v in loss])
     assert len(loss) == 12
     assert np.mean(loss[-3:]) < np.mean(loss[:3]) / 2, loss
+
+
+def _settings_rows(text):
+    """The rows of the printed data settings: first word -> (value text, source)."""
+    lines = text.split("data settings", 1)[1].splitlines()[1:]
+    rows = {}
+    for line in lines:
+        if not line.startswith("  ") or line.startswith("  note"):
+            break
+        cells = [c for c in line.strip().split("  ") if c]
+        rows[cells[0].strip()] = (cells[1].strip(), cells[-1].strip())
+    return rows
+
+
+def test_eval_takes_the_data_settings_from_the_checkpoint(frames, tmp_path, capsys):
+    out = tmp_path / "run"
+    train_args = ["train", "--model", "cspn", "--train", str(frames), "--sampling", "random", "--points", "30"]
+    train_args += ["--crop", "40,56", "--size", "24,32", "--epochs", "1", "--max-steps", "1", "--batch-size", "2"]
+    assert main(train_args + ["--device", "cpu", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    rows = _settings_rows(capsys.readouterr().out)
+    assert rows["crop"] == ("40x56 (HxW), centre", "option") and rows["data"] == ("nyu", "default")
+    extra = torch.load(out / "last.pt", weights_only=False)["config"]["extra"]
+    assert (extra["crop"], extra["size"], extra["sampling"], extra["points"]) == ((40, 56), (24, 32), "random", 30)
+
+    # No data option repeated: the checkpoint's 40x56 crop (the default 448x608 would not fit
+    # the 64x96 frames) resized to 24x32, 30 random points.
+    pred = tmp_path / "pred"
+    base = ["eval", "--checkpoint", str(out / "last.pt"), "--root", str(frames), "--device", "cpu", "--quiet"]
+    assert main(base + ["--save-pred", str(pred)]) == 0
+    printed = capsys.readouterr().out
+    rows = _settings_rows(printed)
+    for name, value in (("crop", "40x56 (HxW), centre"), ("resize", "24x32 (HxW)"), ("sampling", "random")):
+        assert rows[name] == (value, "checkpoint"), name
+    assert rows["points"] == ("at most 30", "checkpoint") and rows["max depth"][1] == "checkpoint"
+    assert "cspn (random, 30)" in printed and "RMSE m" in printed and "δ1.25³ %" in printed
+    assert "wrote 4 predictions (float32 .npy metres)" in printed
+    assert sorted(p.name for p in pred.iterdir()) == ["00000.npy", "00001.npy", "00002.npy", "00003.npy"]
+    # the saved prediction is the model's on the frame the checkpoint's settings make
+    from sspn_ops.training.checkpoint import model_from_checkpoint
+
+    item = NYUv2H5(frames, crop=(40, 56), size=(24, 32), sampler=SparseSampler("random", 30))[2]
+    with torch.no_grad():
+        want = model_from_checkpoint(out / "last.pt")(item["rgb"][None], item["sparse"][None], item["mask"][None])
+    np.testing.assert_allclose(np.load(pred / "00002.npy"), want["depth"][0, 0].numpy(), rtol=1e-5, atol=1e-5)
+
+    # An option overrides the checkpoint, the rest stays the checkpoint's.
+    assert main(base + ["--crop", "48,64", "--size", "none", "--save-pred", str(tmp_path / "p2")]) == 0
+    rows = _settings_rows(capsys.readouterr().out)
+    assert rows["crop"] == ("48x64 (HxW), centre", "option") and rows["resize"] == ("none", "option")
+    assert rows["sampling"] == ("random", "checkpoint")
+    assert np.load(tmp_path / "p2" / "00000.npy").shape == (48, 64)
+
+    # A preset overrides the checkpoint too: sparse-to-dense's 240x320 resize, 228x304 crop, 500 points.
+    assert main(base + ["--protocol", "nlspn", "--save-pred", str(tmp_path / "p3")]) == 0
+    printed = capsys.readouterr().out
+    rows = _settings_rows(printed)
+    assert rows["points"] == ("at most 500", "protocol nlspn") and rows["order"][0] == "resize, then crop"
+    assert rows["evaluated depth"] == ("ground truth in (0, 10] m", "protocol nlspn")
+    assert np.load(tmp_path / "p3" / "00000.npy").shape == (228, 304)
+    assert "cspn (random, 500)" in printed
+
+    # The Sparse SPN paper's 448x608 crop does not fit these frames: one line naming the frame.
+    assert main(base + ["--protocol", "sspn"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sspn-ops eval: error: crop 448x608 (HxW) is larger than the 64x96 frame of ")
+    assert err.endswith("00000.h5") and "\n" not in err
+
+
+def test_protocol_and_kitti_option_errors_are_one_line(frames, tmp_path, capsys):
+    base = ["train", "--train", str(frames), "--out", str(tmp_path), "--device", "cpu", "--quiet"]
+    assert main(base + ["--protocol", "nlspn", "--data", "kitti"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "sspn-ops train: error: --protocol nlspn is a nyu protocol, but the data is 'kitti'"
+    )
+    assert main(base + ["--rgb-root", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == "sspn-ops train: error: --rgb-root is for --data kitti, got data 'nyu'"

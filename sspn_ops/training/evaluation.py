@@ -1,27 +1,37 @@
-"""Evaluating a depth-completion model: the paper's table (RMSE, REL, δ1.02/1.05/1.10)."""
+"""Evaluating a depth-completion model: per-image metrics averaged over images, printed as the
+dataset's table (:data:`sspn_ops.metrics.TABLES`), optionally saving every prediction."""
 
 from __future__ import annotations
 
-from typing import Iterable, Optional
+from typing import Callable, Iterable, Optional
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from ..metrics import depth_metrics, format_metrics_table
 
-#: The columns of the paper's NYUv2 table.
-PAPER_METRICS = ("rmse", "rel", "d102", "d105", "d110")
+#: Called with a batch's frame indices (B,) and predictions (B,1,H,W) metres.
+PredictionSink = Callable[[Tensor, Tensor], None]
 
 
 @torch.no_grad()
 def evaluate(
-    model: nn.Module, batches: Iterable[dict], device: torch.device, *, progress: Optional[object] = None
+    model: nn.Module,
+    batches: Iterable[dict],
+    device: torch.device,
+    *,
+    progress: Optional[object] = None,
+    max_depth: Optional[float] = None,
+    on_prediction: Optional[PredictionSink] = None,
 ) -> dict[str, float]:
-    """Mean over images of every :func:`sspn_ops.depth_metrics` metric (ground truth > 0 only;
-    an image with no valid ground-truth pixel is left out, NaN when every image is).
+    """Mean over images of every :func:`sspn_ops.depth_metrics` metric (ground truth > 0, and
+    ≤ ``max_depth`` metres if given; an image with no valid ground-truth pixel is left out, NaN
+    when every image is).
 
-    ``batches`` yields dicts with rgb, sparse, mask, gt as the datasets of :mod:`sspn_ops.data`
-    give them. The model is put in eval mode and back.
+    ``batches`` yields dicts with rgb, sparse, mask, gt (and index) as the datasets of
+    :mod:`sspn_ops.training.data` give them; ``on_prediction`` receives each batch's ``index``
+    and prediction (e.g. a :class:`~sspn_ops.training.predictions.PredictionWriter`). The
+    model is put in eval mode and back.
     """
     was_training = model.training
     model.eval()
@@ -32,7 +42,9 @@ def evaluate(
         for batch in batches:
             rgb, sparse, mask, gt = (batch[k].to(device) for k in ("rgb", "sparse", "mask", "gt"))
             pred = model(rgb, sparse, mask)["depth"]
-            per_image = depth_metrics(pred, gt, reduce=False)
+            if on_prediction is not None:
+                on_prediction(batch["index"], pred)
+            per_image = depth_metrics(pred, gt, reduce=False, max_depth=max_depth)
             n = int(rgb.shape[0])
             for k, v in per_image.items():
                 # An image without valid ground truth gives NaN: it is left out of the mean
@@ -50,6 +62,6 @@ def evaluate(
     return {k: (v / counts[k] if counts[k] else float("nan")) for k, v in sums.items()}
 
 
-def paper_table(results: dict[str, dict[str, float]]) -> str:
-    """A table of RMSE (m), REL and δ1.02/1.05/1.10 (%) with one row per entry of ``results``."""
-    return format_metrics_table(results, names=PAPER_METRICS)
+def results_table(results: dict[str, dict[str, float]], table: str = "nyu") -> str:
+    """``table``'s columns (nyu or kitti, :data:`sspn_ops.metrics.TABLES`), one row per entry of ``results``."""
+    return format_metrics_table(results, table=table)

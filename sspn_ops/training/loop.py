@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from ..metrics import NAMES, TABLES, format_metrics_line
 from ..models import MODELS, build_model
 from . import distributed
 from .checkpoint import load_checkpoint, restore_rng_states, rng_states, save_checkpoint
@@ -43,7 +44,9 @@ class TrainConfig:
 
     batch_size is the global batch (split over processes); lr_decay multiplies the learning rate
     after every epoch; max_steps stops early (None: all epochs); checkpoint_every also saves
-    every that many steps (0: at the end of each epoch only).
+    every that many steps (0: at the end of each epoch only). The per-epoch evaluation leaves
+    out ground truth beyond eval_max_depth metres (None: none) and prints the ``metrics`` table
+    (nyu or kitti, :data:`sspn_ops.metrics.TABLES`).
     """
 
     out: str
@@ -55,6 +58,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     amp: str = "off"
     max_depth: float = 10.0
+    eval_max_depth: Optional[float] = None
+    metrics: str = "nyu"
     backend: Optional[str] = None
     device: str = "auto"
     seed: int = 0
@@ -79,6 +84,10 @@ class TrainConfig:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+        if self.metrics not in TABLES:
+            raise ValueError(f"metrics must be one of {', '.join(TABLES)}, got {self.metrics!r}")
+        if self.eval_max_depth is not None and not self.eval_max_depth > 0:
+            raise ValueError(f"eval_max_depth must be > 0 metres or None, got {self.eval_max_depth}")
         if self.log not in LOGGERS:
             raise ValueError(f"log must be one of {', '.join(LOGGERS)}, got {self.log!r}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -218,11 +227,8 @@ def _train(
                 _CsvLog(out / "train_log.csv", ["step", "epoch", "loss", "lr"], history["steps"]),
                 _CsvLog(
                     out / "eval_log.csv",
-                    ["epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae"],
-                    [
-                        {k: e[k] for k in ("epoch", "step", "rmse", "rel", "d102", "d105", "d110", "mae")}
-                        for e in history["evals"]
-                    ],
+                    ["epoch", "step", *NAMES],
+                    [{k: e.get(k, "") for k in ("epoch", "step", *NAMES)} for e in history["evals"]],
                 ),
             )
         else:
@@ -289,11 +295,8 @@ def _train(
             metrics = _evaluate(model, val_set, ctx, cfg)
             if metrics is not None:
                 history["evals"].append({"epoch": epoch, "step": step, **metrics})
-                _log_eval(logs, history["evals"][-1])
-                bar.write(
-                    f"epoch {epoch}: RMSE {metrics['rmse']:.3f} m, REL {metrics['rel']:.3f}, "
-                    f"δ1.05 {metrics['d105']:.1f} %"
-                )
+                _log_eval(logs, history["evals"][-1], cfg.metrics)
+                bar.write(f"epoch {epoch}: {format_metrics_line(metrics, cfg.metrics)}")
         _save(out, ctx, cfg, model, optimizer, scheduler, scaler, epoch, step, history, steps_per_epoch)
     bar.close()
     if step % steps_per_epoch:  # stopped mid-epoch by max_steps: keep the state for a resume
@@ -316,11 +319,11 @@ def _log_step(logs, row: dict) -> None:
         logs.add_scalar("train/lr", row["lr"], row["step"])
 
 
-def _log_eval(logs, row: dict) -> None:
+def _log_eval(logs, row: dict, table: str) -> None:
     if isinstance(logs, tuple):
-        logs[1].write({k: row[k] for k in logs[1].fields})
+        logs[1].write({k: row.get(k, "") for k in logs[1].fields})
     elif logs is not None:
-        for k in ("rmse", "rel", "d102", "d105", "d110"):
+        for k in TABLES[table]:
             logs.add_scalar(f"eval/{k}", row[k], row["step"])
 
 
@@ -328,7 +331,7 @@ def _evaluate(model, val_set, ctx, cfg) -> Optional[dict]:
     metrics = None
     if ctx.main:
         loader = DataLoader(val_set, batch_size=1, shuffle=False, num_workers=cfg.workers)
-        metrics = evaluate(model, loader, ctx.device)
+        metrics = evaluate(model, loader, ctx.device, max_depth=cfg.eval_max_depth)
     distributed.barrier(ctx)
     return metrics
 

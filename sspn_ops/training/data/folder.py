@@ -9,7 +9,7 @@ import re
 from pathlib import Path
 from typing import Union
 
-from ...completion.depth_io import read_depth, read_rgb
+from ...completion.depth_io import parse_depth_scale, read_depth, read_rgb
 from .frames import DepthFrames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".npy")
@@ -53,6 +53,10 @@ class RGBDFolder(DepthFrames):
             raise FileNotFoundError(f"no images under {str(root / 'rgb')!r}")
         self.depth_scale = depth_scale
         self.names = [str(d) for _, d in self.pairs]
+        # Predictions in the folder's own convention: .npy metres if its depth maps are, else
+        # uint16 PNGs with its scale.
+        npy = all(d.suffix.lower() == ".npy" for _, d in self.pairs)
+        self.prediction_scale = None if npy else parse_depth_scale(depth_scale)
 
     def load(self, index: int):
         rgb_path, depth_path = self.pairs[index]

@@ -4,10 +4,14 @@ A subclass lists its frames and implements ``load(index) -> (rgb, gt, lidar)``: 
 uint8, gt (H,W) float32 metres (0 = invalid), lidar (H,W) float32 metres or None. An item is a
 dict of float32 tensors: ``rgb`` (3,h,w) in [0, 1], ``sparse`` (1,h,w) metres, ``mask`` (1,h,w)
 1 at samples, ``gt`` (1,h,w) metres, and ``index``.
+
+Predictions saved by ``sspn-ops eval --save-pred`` take each frame's :meth:`DepthFrames.prediction_name`
+and the dataset's :attr:`DepthFrames.prediction_scale` (its own depth convention).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -40,7 +44,9 @@ def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray
 class DepthFrames(Dataset):
     """Base class. Args:
     crop: (h, w) crop, or None for the whole frame; ``crop_at`` "center" or "bottom".
-    size: (h, w) to resize to after cropping (image by area, depth by nearest), or None.
+    size: (h, w) to resize to (image by area, depth by nearest), or None.
+    resize_first: resize the whole frame to ``size`` and then crop (sparse-to-dense's NYUv2
+        protocol: 240x320, then 228x304), instead of cropping first (the default).
     sampler: a :class:`SparseSampler` (default: keypoint, 800 points).
     augment: an :class:`Augmentation` for training, or None (evaluation).
     seed: with the epoch (:meth:`set_epoch`) and the index, seeds random sampling and augmentation.
@@ -54,6 +60,7 @@ class DepthFrames(Dataset):
         crop: Optional[tuple[int, int]] = None,
         crop_at: str = "center",
         size: Optional[tuple[int, int]] = None,
+        resize_first: bool = False,
         sampler: Optional[SparseSampler] = None,
         augment: Optional[Augmentation] = None,
         seed: int = 0,
@@ -64,7 +71,7 @@ class DepthFrames(Dataset):
         for name, v in (("crop", crop), ("size", size)):
             if v is not None and (len(v) != 2 or any(not isinstance(s, int) or s < 1 for s in v)):
                 raise ValueError(f"{name} must be (height, width) in pixels, got {v!r}")
-        self.crop, self.crop_at, self.size = crop, crop_at, size
+        self.crop, self.crop_at, self.size, self.resize_first = crop, crop_at, size, bool(resize_first)
         self.sampler = sampler or SparseSampler()
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
             raise ValueError(f"repeat must be an integer >= 1, got {repeat!r}")
@@ -78,6 +85,13 @@ class DepthFrames(Dataset):
         return len(self.names) * self.repeat
 
     names: list[str] = []
+    #: Units per metre of the uint16 PNGs predictions are saved as; None: float32 .npy metres.
+    prediction_scale: Optional[float] = None
+
+    def prediction_name(self, index: int) -> str:
+        """The relative path a prediction of frame ``index`` is saved under (with its suffix):
+        by default the frame file's name with the suffix of :attr:`prediction_scale`."""
+        return str(Path(Path(self.names[index]).name).with_suffix(".npy" if self.prediction_scale is None else ".png"))
 
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
         raise NotImplementedError
@@ -85,18 +99,28 @@ class DepthFrames(Dataset):
     def prepare(self, index: int) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
         """The cropped and resized frame, before sampling and augmentation."""
         rgb, gt, lidar = self.load(index)
-        if self.crop is not None:
-            top, left = crop_box(gt.shape, self.crop, self.crop_at)
-            h, w = self.crop
-            rgb, gt = rgb[top : top + h, left : left + w], gt[top : top + h, left : left + w]
-            lidar = None if lidar is None else lidar[top : top + h, left : left + w]
-        if self.size is not None:
-            rgb, gt = (
-                _resize(np.ascontiguousarray(rgb), self.size, False),
-                _resize(np.ascontiguousarray(gt), self.size, True),
-            )
-            lidar = None if lidar is None else _resize(np.ascontiguousarray(lidar), self.size, True)
+        steps = (self._resized, self._cropped) if self.resize_first else (self._cropped, self._resized)
+        for step in steps:
+            rgb, gt, lidar = step(rgb, gt, lidar, index)
         return np.ascontiguousarray(rgb), np.ascontiguousarray(gt, dtype=np.float32), lidar
+
+    def _cropped(self, rgb, gt, lidar, index):
+        if self.crop is None:
+            return rgb, gt, lidar
+        try:
+            top, left = crop_box(gt.shape, self.crop, self.crop_at)
+        except ValueError as exc:
+            raise ValueError(f"{exc} of {self.names[index]}") from None
+        h, w = self.crop
+        rgb, gt = rgb[top : top + h, left : left + w], gt[top : top + h, left : left + w]
+        return rgb, gt, None if lidar is None else lidar[top : top + h, left : left + w]
+
+    def _resized(self, rgb, gt, lidar, index):
+        if self.size is None:
+            return rgb, gt, lidar
+        rgb = _resize(np.ascontiguousarray(rgb), self.size, False)
+        gt = _resize(np.ascontiguousarray(gt), self.size, True)
+        return rgb, gt, None if lidar is None else _resize(np.ascontiguousarray(lidar), self.size, True)
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):
@@ -106,7 +130,9 @@ class DepthFrames(Dataset):
         training = self.augment is not None
         # Evaluation draws the same random points every time; training new ones every epoch.
         seed = tuple(s % 2**32 for s in (self.seed, self.epoch + 1 if training else 0, sample))
-        key = f"{self.names[index]}|{self.crop}|{self.crop_at}|{self.size}"
+        key = f"{self.names[index]}|{self.crop}|{self.crop_at}|{self.size}" + (
+            "|resize-first" if self.resize_first else ""
+        )
         sparse, mask = self.sampler(rgb, gt, key=key, seed=seed, lidar=lidar)
         img = rgb.astype(np.float32) / 255.0
         if training:

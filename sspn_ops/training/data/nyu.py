@@ -54,6 +54,14 @@ class NYUv2H5(DepthFrames):
             raise FileNotFoundError(f"no .h5 files under {str(root)!r} (expected the sparse-to-dense NYUv2 layout)")
         self.files = files
         self.names = [str(f) for f in files]
+        # Predictions keep the folders below the files' common parent (nyudepthv2/val/official/
+        # 00001.h5 -> official/00001.npy): frame numbers repeat across scenes.
+        parents = [f.resolve().parent for f in files]
+        self._common = Path(os.path.commonpath(parents))
+
+    def prediction_name(self, index: int) -> str:
+        """``<folders below the files' common parent>/<frame>.npy``: float32 metres, as the .h5 depth."""
+        return str(self.files[index].resolve().relative_to(self._common).with_suffix(".npy"))
 
     def load(self, index: int):
         with _h5py().File(self.files[index], "r") as f:
