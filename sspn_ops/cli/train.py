@@ -287,10 +287,11 @@ def _train(args: argparse.Namespace) -> int:
         extra=settings.to_config(),
     )
     cfg.check()
+    if main_rank:
+        print(settings.describe())
     train_set = _dataset(args, settings, args.train, training=True, split=args.split)
     val_set = _dataset(args, settings, args.val, training=False, split=args.val_split) if args.val else None
     if main_rank:
-        print(settings.describe())
         print(
             f"train: {len(train_set)} samples of {settings['data']}{_describe_split(train_set)}"
             + (f"; val: {len(val_set)} frames{_describe_split(val_set)}" if val_set is not None else "")
@@ -326,8 +327,8 @@ def _eval(args: argparse.Namespace) -> int:
         _explicit(args), protocol=args.protocol, checkpoint=checkpoint_settings(state["config"]), fixed=("max_depth",)
     )
     _check_kitti_options(args, settings["data"])
-    data = _dataset(args, settings, args.root, training=False, split=args.split)
     print(settings.describe())
+    data = _dataset(args, settings, args.root, training=False, split=args.split)
     writer = PredictionWriter(args.save_pred, data) if args.save_pred else None
     bar = tqdm(total=len(data), desc="eval", disable=args.quiet, leave=False, file=sys.stderr)
     metrics = evaluate(

@@ -229,7 +229,9 @@ def resolve(
         raise ValueError(f"protocol must be one of {', '.join(PRESETS)}, got {protocol!r}")
     for name in fixed:
         if name in explicit:
-            raise ValueError(f"{name} is the checkpoint's ({checkpoint.get(name)!r}) and cannot be changed here")
+            raise ValueError(
+                f"{name} is the checkpoint's ({(checkpoint or {}).get(name)!r}) and cannot be changed here"
+            )
     preset = PRESETS[protocol].values if protocol else {}
     ckpt = dict(checkpoint or {})
     layers = [(explicit, "option"), (preset, f"protocol {protocol}"), (ckpt, "checkpoint")]
