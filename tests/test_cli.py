@@ -142,7 +142,8 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
     npy = np.load(tmp_path / "dense.npy")
     assert png.dtype == np.uint16 and png.shape == depth.shape and npy.shape == depth.shape
     np.testing.assert_allclose(png / 1000.0, npy, atol=6e-4)
-    assert cv2.imread(str(tmp_path / "dense_preview.png")).shape == (96, 128, 3)
+    preview = cv2.imread(str(tmp_path / "dense_preview.png"))
+    assert preview.shape[0] == 96 and preview.shape[1] > 128  # the depth, then its colour bar
     rel = float(text.split("multigrid")[1].split()[2])  # the NYU table: RMSE, MAE, REL, ...
     assert rel < 0.15
     # a sparse depth image with the KITTI scale, .npy output only
@@ -188,7 +189,7 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
         ),
         (
             ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/no/such/o.png"],
-            "--out folder does not exist",
+            "/no/such' does not exist",
         ),
         (
             ["--rgb", "{t}/rgb.png", "--sparse", "{t}/points.npy", "--out", "{t}/o.png", "--depth-scale", "feet"],
@@ -273,7 +274,7 @@ def test_demo_on_a_real_frame(real_data, tmp_path, capsys):
         (["--rgb", "x.png"], "--rgb and --depth go together"),
         (["--points", "0"], "--points must be >= 1"),
         (["--rgb", "{t}/missing.png", "--depth", "{t}/missing.png"], "rgb file not found"),
-        (["--out", "{t}/no/such/demo.png"], "--out folder does not exist"),
+        (["--out", "{t}/no/such/demo.png"], "/no/such' does not exist"),
     ],
 )
 def test_demo_bad_input(tmp_path, capsys, argv, message):

@@ -4,6 +4,11 @@ import numpy as np
 import pytest
 
 from sspn_ops.completion.depth_io import (
+    check_png_range,
+    density_warning,
+    depth_is_scaled,
+    depth_range_warning,
+    largest_png_scale,
     parse_depth_scale,
     points_to_sparse,
     read_depth,
@@ -36,9 +41,74 @@ def test_uint16_png_with_scales(tmp_path, scale, expected):
 def test_npy_metres_and_roundtrip_png(tmp_path):
     np.save(tmp_path / "d.npy", np.array([[1.5, np.nan], [-1.0, 2.0]], np.float32))
     np.testing.assert_array_equal(read_depth(tmp_path / "d.npy"), [[1.5, 0], [0, 2.0]])
-    write_depth_png(tmp_path / "o.png", np.array([[1.2344, 70.0, np.nan]]))
+    write_depth_png(tmp_path / "o.png", np.array([[1.2344, 65.5, np.nan, -2.0]]))
     raw = cv2.imread(str(tmp_path / "o.png"), cv2.IMREAD_UNCHANGED)
-    assert raw.dtype == np.uint16 and raw.tolist() == [[1234, 65535, 0]]  # mm, clipped, NaN -> 0
+    assert raw.dtype == np.uint16 and raw.tolist() == [[1234, 65500, 0, 0]]  # mm; NaN, negative -> 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy", "o.png"]  # no temporary left beside it
+
+
+def test_png_never_clips_silently(tmp_path):
+    # 70 m does not fit in millimetres (65.535 m at most): an error naming the depth and a scale
+    with pytest.raises(ValueError, match=r"reaches 70\.00 m, beyond the 65\.535 m .* scale 936 or less \(e\.g\. kitti"):
+        write_depth_png(tmp_path / "o.png", np.array([[1.0, 70.0]]))
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary
+    write_depth_png(tmp_path / "o.png", np.array([[1.0, 70.0]]), clip=True)  # asked for: clipped
+    assert cv2.imread(str(tmp_path / "o.png"), cv2.IMREAD_UNCHANGED).tolist() == [[1000, 65535]]
+    write_depth_png(tmp_path / "k.png", np.array([[1.0, 83.2]]), "kitti")  # KITTI's scale holds 256 m
+    np.testing.assert_allclose(read_depth(tmp_path / "k.png", "kitti"), [[1.0, 83.2]], atol=1 / 512)
+
+
+@pytest.mark.parametrize(
+    "depth,scale,fits",
+    [(65.535, 1000, True), (65.536, 1000, False), (83.23, 256, True), (256.0, 256, False), (0.6, 100000, True)],
+)
+def test_check_png_range(depth, scale, fits):
+    if fits:
+        check_png_range(depth, scale)
+    else:
+        with pytest.raises(ValueError, match=f"reaches {depth:.2f} m"):
+            check_png_range(depth, scale, scale_name="--out-scale", npy_hint="--out d.npy")
+    assert largest_png_scale(83.23) == 787 and np.rint(83.23 * 787) <= 65535 < np.rint(83.23 * 788)
+
+
+def test_eight_bit_depth_needs_its_scale(tmp_path):
+    img = np.array([[0, 100, 255]], np.uint8)
+    cv2.imwrite(str(tmp_path / "d8.png"), img)
+    np.save(tmp_path / "d8.npy", img)
+    for name in ("d8.png", "d8.npy"):
+        with pytest.raises(ValueError, match="is 8-bit .* give its units per metre with --depth-scale"):
+            read_depth(tmp_path / name, scale_name="--depth-scale")
+        with pytest.raises(ValueError, match="8-bit .* with scale "):
+            read_sparse(tmp_path / name, (1, 3))
+        np.testing.assert_allclose(read_depth(tmp_path / name, 25), [[0, 4.0, 10.2]], rtol=1e-6)  # given: fine
+    cv2.imwrite(str(tmp_path / "d16.png"), img.astype(np.uint16))  # 16-bit keeps the mm default
+    np.testing.assert_allclose(read_depth(tmp_path / "d16.png"), [[0, 0.1, 0.255]], rtol=1e-6)
+
+
+def test_depth_is_scaled(tmp_path):
+    cv2.imwrite(str(tmp_path / "d.png"), np.ones((2, 2), np.uint16))
+    np.save(tmp_path / "f.npy", np.ones((2, 2), np.float32))
+    np.save(tmp_path / "i.npy", np.ones((2, 2), np.uint16))
+    np.save(tmp_path / "p.npy", np.ones((5, 3), np.float32))
+    (tmp_path / "p.txt").write_text("1 1 2.0\n")
+    got = {n: depth_is_scaled(tmp_path / n) for n in ("d.png", "f.npy", "i.npy", "p.npy", "p.txt")}
+    assert got == {"d.png": True, "f.npy": False, "i.npy": True, "p.npy": False, "p.txt": False}
+
+
+def test_depth_range_and_density_warnings():
+    d = np.zeros((10, 10), np.float32)
+    d[0, :5] = [0.05, 0.1, 0.2, 0.25, 0.255]  # an 8-bit image read as millimetres
+    w = depth_range_warning(d, name="--sparse", scale=None, scaled=True, scale_name="--depth-scale")
+    assert "--sparse only reaches 0.255 m at --depth-scale 1000 units per metre, the default" in w and "kitti" in w
+    w = depth_range_warning(d * 2000, name="--gt", scale=256.0, scaled=True, scale_name="--depth-scale")
+    assert "--gt reaches 510 m at --depth-scale 256" in w
+    assert "read as metres" in depth_range_warning(d, name="--sparse", scale=None, scaled=False)
+    assert depth_range_warning(d * 100, name="x", scale=None, scaled=True) is None  # 25.5 m: plausible
+    assert depth_range_warning(np.zeros((2, 2)), name="x", scale=None, scaled=True) is None
+    assert density_warning(d > 0, name="--sparse") is None  # 5%
+    dense = np.ones((10, 10))
+    dense[:6] = 0  # 40%
+    assert "--sparse has depth at 40% of the pixels" in density_warning(dense, name="--sparse")
 
 
 def test_sparse_as_image_and_as_points(tmp_path):

@@ -1,12 +1,22 @@
 """The ``complete``, ``demo`` and ``receptive-field`` subcommands of ``sspn-ops``.
 
 Library errors (bad files, sizes, parameters, a missing optional package) become one line
-``sspn-ops CMD: error: ...`` on stderr and exit status 2, as argparse's own errors do.
+``sspn-ops CMD: error: ...`` on stderr and exit status 2, as argparse's own errors do; OS
+errors (a folder that cannot be written, a full disk) get the same treatment in
+:func:`sspn_ops.cli.main.main`. Doubtful input (depth far outside 0.3..300 m at the given
+scale, "sparse" depth on more than 30% of the pixels) gets one line
+``sspn-ops CMD: warning: ...`` on stderr and the command goes on.
+
+Every file a command writes goes through
+:class:`sspn_ops.completion.atomic_outputs.AtomicOutputs`: reserved (checked) before the
+work, written to temporaries, renamed into place together; a failure leaves none of them.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import io
 import sys
 import time
 from pathlib import Path
@@ -86,16 +96,22 @@ def add_completion_commands(sub) -> None:
     )
     c.add_argument(
         "--depth-scale",
-        default="1000",
-        help="units per metre of integer depth files: a number, mm (1000, default), kitti (256), tum (5000)",
+        default=None,
+        help="units per metre of integer depth files: a number, mm (1000), kitti (256), tum (5000); "
+        "default mm for 16-bit files; 8-bit files need it given",
     )
     c.add_argument(
         "--out",
         required=True,
-        help="output: .png (16-bit, --out-scale units per metre), .npy (float metres), "
-        "or a name without suffix for both; a _preview.png is written beside it",
+        help="output: .png (16-bit, --out-scale units per metre), .npy (float metres, lossless), "
+        "or a name without suffix for both; a _preview.png (colour bar, depth range) is written beside it",
     )
-    c.add_argument("--out-scale", default="1000", help="units per metre of the 16-bit PNG output (default 1000: mm)")
+    c.add_argument(
+        "--out-scale",
+        default=None,
+        help="units per metre of the 16-bit PNG output (default: --depth-scale's, else 1000 = mm); depth "
+        "beyond 65535 / scale metres is an error, never clipped",
+    )
     c.add_argument("--gt", help="ground-truth depth file (same formats and --depth-scale): print the metrics")
     c.add_argument(
         "--metrics", choices=tuple(TABLES), help="table for --gt (default: kitti if --depth-scale is kitti, else nyu)"
@@ -118,8 +134,18 @@ def add_completion_commands(sub) -> None:
     )
     d.add_argument("--rgb", help="a real frame's image (needs --depth)")
     d.add_argument("--depth", help="its ground-truth depth (integer image with --depth-scale, or .npy metres)")
-    d.add_argument("--depth-scale", default="1000", help="units per metre of --depth (default 1000: mm; kitti, tum)")
-    d.add_argument("--points", type=int, default=800, help="at most this many keypoints (default 800, as the paper)")
+    d.add_argument(
+        "--depth-scale",
+        default=None,
+        help="units per metre of --depth: a number, mm (1000), kitti (256), tum (5000); default mm for 16-bit "
+        "files; 8-bit files need it given",
+    )
+    d.add_argument(
+        "--points",
+        type=int,
+        default=800,
+        help="at most this many keypoints, detected where --depth is valid (default 800, as the paper)",
+    )
     d.add_argument(
         "--sampler", choices=("sift", "fast", "uniform"), default="sift", help="where depth is known (default sift)"
     )
@@ -149,73 +175,139 @@ def run_completion_command(args: argparse.Namespace) -> int:
     }
     try:
         return handlers[args.command](args)
-    except (ValueError, TypeError, FileNotFoundError, ImportError, RuntimeError) as exc:
+    except (ValueError, TypeError, ImportError, RuntimeError) as exc:  # OS errors: cli/main.py
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"sspn-ops {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 
-def _check_out_dir(path: Path, option: str) -> None:
-    if not path.parent.exists():
-        raise FileNotFoundError(f"{option} folder does not exist: {str(path.parent)!r}")
+def _warn(args: argparse.Namespace, message: Optional[str]) -> None:
+    """The CLI's one way to warn: one line on stderr (nothing for None)."""
+    if message:
+        print(f"sspn-ops {args.command}: warning: {message}", file=sys.stderr)
+
+
+def _figure_bytes(draw: Callable[[io.BytesIO], object]) -> bytes:
+    buf = io.BytesIO()
+    draw(buf)
+    return buf.getvalue()
+
+
+def _warm_up_crop(rgb: np.ndarray, sparse: np.ndarray, size: int = 64):
+    """The top-left ``size`` x ``size`` of the inputs with one sample (the median depth) at its
+    centre: a cheap first call that loads the backend and its kernels for the real one."""
+    h, w = min(size, rgb.shape[0]), min(size, rgb.shape[1])
+    sp = np.zeros((h, w), np.float32)
+    sp[h // 2, w // 2] = float(np.median(sparse[sparse > 0]))
+    return np.ascontiguousarray(rgb[:h, :w]), sp, (sp > 0).astype(np.float32)
 
 
 def _complete(args: argparse.Namespace) -> int:
-    from ..completion.depth_io import parse_depth_scale, read_depth, read_rgb, read_sparse, write_depth_png
-    from ..completion.figures import depth_preview
+    from ..completion.atomic_outputs import AtomicOutputs
+    from ..completion.depth_io import (
+        check_png_range,
+        density_warning,
+        depth_is_scaled,
+        depth_range_warning,
+        encode_depth_png,
+        parse_depth_scale,
+        read_depth,
+        read_rgb,
+        read_sparse,
+    )
+    from ..completion.figures import depth_preview, png_bytes
     from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
 
-    scale = parse_depth_scale(args.depth_scale)
-    out_scale = parse_depth_scale(args.out_scale)
+    scale = parse_depth_scale(args.depth_scale)  # None: not given (mm for 16-bit files)
+    # The PNG keeps the input's units unless told otherwise: KITTI in, KITTI out (to 256 m).
+    out_scale = parse_depth_scale(args.out_scale) if args.out_scale is not None else (scale or 1000.0)
     out = Path(args.out)
-    if out.suffix.lower() not in ("", ".png", ".npy"):
+    suffix = out.suffix.lower()
+    if suffix not in ("", ".png", ".npy"):
         raise ValueError(f"--out must end in .png or .npy, or have no suffix (both), got {args.out!r}")
-    _check_out_dir(out, "--out")
+    if suffix == "" and out.is_dir():
+        raise IsADirectoryError(
+            errno.EISDIR, f"--out {args.out!r} is a folder; give a file name in it, e.g. {str(out / 'dense')!r}"
+        )
+    png = out.with_suffix(".png") if suffix in ("", ".png") else None
+    npy = out.with_suffix(".npy") if suffix in ("", ".npy") else None
+    preview = out.with_name(out.stem + "_preview.png")
+    npy_hint = f"--out {out.with_suffix('.npy')}"
     rgb = read_rgb(args.rgb)
-    sparse, mask = read_sparse(args.sparse, rgb.shape[:2], scale)
+    sparse, mask = read_sparse(args.sparse, rgb.shape[:2], scale, scale_name="--depth-scale")
+    _warn(
+        args,
+        depth_range_warning(
+            sparse, name="--sparse", scale=scale, scaled=depth_is_scaled(args.sparse), scale_name="--depth-scale"
+        ),
+    )
+    _warn(args, density_warning(mask, name="--sparse"))
     gt = None
     if args.gt:
-        gt = read_depth(args.gt, scale)
+        gt = read_depth(args.gt, scale, scale_name="--depth-scale")
         if gt.shape != rgb.shape[:2]:
             raise ValueError(
                 f"--gt is {gt.shape[1]}x{gt.shape[0]} (WxH) but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; they must match"
             )
-    start = time.perf_counter()
-    if args.checkpoint:
-        dense = _complete_with_model(args.checkpoint, args.device, args.backend, rgb, sparse, mask)
-        method = "model"
-    else:
-        dense = comp.complete_depth(rgb, sparse, mask, **_schedule(args))
-        method = "multigrid"
-    seconds = time.perf_counter() - start
-    written = []
-    if out.suffix.lower() in ("", ".png"):
-        written.append(write_depth_png(out.with_suffix(".png"), dense, out_scale))
-    if out.suffix.lower() in ("", ".npy"):
-        np.save(out.with_suffix(".npy"), dense.astype(np.float32))
-        written.append(out.with_suffix(".npy"))
-    import cv2
-
-    preview = out.with_name(out.stem + "_preview.png")
-    if not cv2.imwrite(str(preview), depth_preview(dense)):
-        raise RuntimeError(f"could not write the preview {str(preview)!r}")
-    written.append(preview)
+        _warn(
+            args,
+            depth_range_warning(
+                gt, name="--gt", scale=scale, scaled=depth_is_scaled(args.gt), scale_name="--depth-scale"
+            ),
+        )
+    if png is not None:  # the training-free result stays within the samples' range: fail before the work
+        check_png_range(
+            float(sparse[mask > 0].max()), out_scale, what="--sparse", scale_name="--out-scale", npy_hint=npy_hint
+        )
+    paths = [p for p in (png, npy, preview) if p is not None]
+    with AtomicOutputs({p: "--out" for p in paths}) as outputs:  # the folder is checked here, before the work
+        start = time.perf_counter()
+        if args.checkpoint:
+            run = _model_runner(args.checkpoint, args.device, args.backend)
+            method, setup = "model", "load the checkpoint, then a first call"
+        else:
+            schedule = _schedule(args)
+            run = lambda r, s, m: comp.complete_depth(r, s, m, **schedule)  # noqa: E731
+            method, setup = "multigrid", "load the propagation backend and its kernels: a first call"
+        crop = _warm_up_crop(rgb, sparse)
+        run(*crop)
+        setup_seconds = time.perf_counter() - start
+        start = time.perf_counter()
+        dense = run(rgb, sparse, mask)
+        seconds = time.perf_counter() - start
+        if png is not None:
+            check_png_range(
+                float(np.nanmax(dense)),
+                out_scale,
+                what="the completed depth",
+                scale_name="--out-scale",
+                npy_hint=npy_hint,
+            )
+            outputs.write(png, encode_depth_png(dense, out_scale))
+        if npy is not None:
+            buf = io.BytesIO()
+            np.save(buf, dense.astype(np.float32))
+            outputs.write(npy, buf.getvalue())
+        outputs.write(preview, png_bytes(depth_preview(dense, colorbar=True)))
+        written = outputs.commit()
     print(
-        f"completed {rgb.shape[1]}x{rgb.shape[0]} from {int(mask.sum())} samples in {seconds * 1000:.0f} ms; "
-        f"depth {float(dense.min()):.2f}..{float(dense.max()):.2f} m"
+        f"setup {setup_seconds:.2f} s ({setup} on a {crop[0].shape[1]}x{crop[0].shape[0]} crop; paid once per process)"
+    )
+    print(
+        f"completed {rgb.shape[1]}x{rgb.shape[0]} from {int(mask.sum())} samples in {seconds * 1000:.0f} ms "
+        f"(this call alone, after the setup); depth {float(dense.min()):.2f}..{float(dense.max()):.2f} m"
     )
     for p in written:
-        print(f"wrote {p}")
+        print(f"wrote {p}" + (f" (16-bit, {out_scale:g} units per metre)" if p == png else ""))
     if gt is not None:
         table = table_for_depth_scale(scale, args.metrics)
         print(format_metrics_table({method: depth_metrics(dense, gt)}, table=table))
     return 0
 
 
-def _complete_with_model(
-    checkpoint: str, device: str, backend: Optional[str], rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray
-) -> np.ndarray:
-    """Dense depth (H,W) metres from a trained model: rgb (H,W,3) uint8, sparse and mask (H,W)."""
+def _model_runner(checkpoint: str, device: str, backend: Optional[str]) -> Callable:
+    """A function (rgb (H,W,3) uint8, sparse (H,W), mask (H,W)) -> dense (H,W) metres with the
+    trained model of ``checkpoint`` on ``device``."""
     import torch
 
     from ..training.checkpoint import model_from_checkpoint
@@ -225,21 +317,21 @@ def _complete_with_model(
     except RuntimeError as exc:
         raise ValueError(f"--device {device!r} is not a torch device: {exc}") from None
     model = model_from_checkpoint(checkpoint, backend=backend, map_location=dev).to(dev)
-    img = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32).transpose(2, 0, 1) / 255.0)[None].to(dev)
-    sp = torch.from_numpy(np.asarray(sparse, dtype=np.float32))[None, None].to(dev)
-    m = torch.from_numpy(np.asarray(mask, dtype=np.float32))[None, None].to(dev)
-    with torch.no_grad():
-        return model(img, sp, m)["depth"][0, 0].float().cpu().numpy()
+
+    def run(rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        img = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32).transpose(2, 0, 1) / 255.0)[None].to(dev)
+        sp = torch.from_numpy(np.asarray(sparse, dtype=np.float32))[None, None].to(dev)
+        m = torch.from_numpy(np.asarray(mask, dtype=np.float32))[None, None].to(dev)
+        with torch.no_grad():
+            return model(img, sp, m)["depth"][0, 0].float().cpu().numpy()
+
+    return run
 
 
 def _demo(args: argparse.Namespace) -> int:
-    import torch
-    from tqdm import tqdm
-
-    from ..completion.depth_io import parse_depth_scale, read_depth, read_rgb
-    from ..completion.figures import comparison_figure
-    from ..completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
-    from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
+    from ..completion.atomic_outputs import AtomicOutputs
+    from ..completion.depth_io import depth_is_scaled, depth_range_warning, parse_depth_scale, read_depth, read_rgb
+    from ..completion.figures import require_matplotlib
 
     if (args.rgb is None) != (args.depth is None):
         raise ValueError("--rgb and --depth go together (a real frame and its ground truth); give both or neither")
@@ -247,33 +339,63 @@ def _demo(args: argparse.Namespace) -> int:
         raise ValueError(f"--points must be >= 1, got {args.points}")
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
-    out = Path(args.out)
-    _check_out_dir(out, "--out")
+    require_matplotlib()  # before the work, not after it
+    scale = parse_depth_scale(args.depth_scale)
     if args.rgb:
-        rgb, gt = read_rgb(args.rgb), read_depth(args.depth, args.depth_scale)
+        rgb, gt = read_rgb(args.rgb), read_depth(args.depth, scale, scale_name="--depth-scale")
         if gt.shape != rgb.shape[:2]:
             raise ValueError(
                 f"--depth is {gt.shape[1]}x{gt.shape[0]} (WxH) but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
                 "they must match"
             )
+        _warn(
+            args,
+            depth_range_warning(
+                gt, name="--depth", scale=scale, scaled=depth_is_scaled(args.depth), scale_name="--depth-scale"
+            ),
+        )
         scene = f"{Path(args.rgb).name}"
     else:
         from ..completion.demo_scene import room_scene
 
         rgb, gt = room_scene()
         scene = "built-in synthetic room"
+    valid = np.isfinite(gt) & (gt > 0)
+    if not valid.any():
+        raise ValueError("--depth has no valid pixel (every depth is 0, negative or not finite)")
+    with AtomicOutputs({args.out: "--out"}) as outputs:  # the folder is checked now, before the work
+        return _demo_run(args, outputs, rgb, gt, valid, scene, scale)
+
+
+def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from ..completion.figures import comparison_figure
+    from ..completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
+    from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
+
     H, W = gt.shape
     start = time.perf_counter()
+    # Keypoints only where the depth is valid: a keypoint without depth is a wasted sample
+    # (KITTI's ground truth covers ~20% of the frame; unrestricted SIFT kept 93 of 800). Where
+    # the strong SIFT keypoints there are too few, weaker ones fill up (strongest still first).
+    lowered = ""
     if args.sampler == "sift":
-        points = sift_keypoints(rgb, args.points)
+        for contrast in (0.04, 0.02, 0.01, 0.005):
+            points = sift_keypoints(rgb, args.points, mask=valid, contrast_threshold=contrast)
+            if len(points) >= args.points:
+                break
+        if contrast != 0.04:
+            lowered = f", SIFT contrast threshold lowered to {contrast:g} to find them"
     elif args.sampler == "fast":
-        points = fast_keypoints(rgb, args.points)
+        points = fast_keypoints(rgb, args.points, mask=valid)
     else:
-        points = uniform_points(gt.shape, args.points, mask=gt > 0)
+        points = uniform_points(gt.shape, args.points, mask=valid)
     sample_ms = (time.perf_counter() - start) * 1000
     sparse, mask = sparse_from_depth(gt, points)
     if not mask.any():
-        raise ValueError(f"none of the {len(points)} {args.sampler} points has valid depth in --depth")
+        raise ValueError(f"the {args.sampler} detector found no point where --depth is valid")
     multigrid = _schedule(args)
     device = multigrid.pop("device")
     cspn = dict(comp.CSPN_SCHEDULE, sigma=args.sigma, backend=args.backend)
@@ -281,8 +403,9 @@ def _demo(args: argparse.Namespace) -> int:
     label_mg = f"multigrid: {args.levels} levels x {its if isinstance(its, int) else its} it"
     methods = [("CSPN schedule: 24 it, d=1", cspn), (label_mg, multigrid)]
     print(
-        f"{scene}, {W}x{H}: {int(mask.sum())} of {len(points)} {args.sampler} points with depth "
-        f"({sample_ms:.0f} ms to detect); {torch.get_num_threads()} torch threads, device {device}"
+        f"{scene}, {W}x{H}: {int(mask.sum())} {args.sampler} points (of {args.points} asked) where the depth is "
+        f"valid ({valid.mean():.0%} of the pixels{lowered}; {sample_ms:.0f} ms to detect); "
+        f"{torch.get_num_threads()} torch threads, device {device}"
     )
     results, times = [], {}
     bar = tqdm(
@@ -299,28 +422,37 @@ def _demo(args: argparse.Namespace) -> int:
         results.append((label, dense, depth_metrics(dense, gt)))
         times[label] = {"ms": f"{np.median(runs) * 1000:.0f}"}
     bar.close()
-    table = table_for_depth_scale(parse_depth_scale(args.depth_scale) if args.rgb else None, args.metrics)
+    table = table_for_depth_scale(scale if args.rgb else None, args.metrics)
     print(format_metrics_table({label: m for label, _, m in results}, extra=times, table=table))
-    comparison_figure(
-        out,
-        rgb,
-        points[mask[points[:, 1], points[:, 0]] > 0],
-        gt,
-        results,
-        title=f"{scene}: {int(mask.sum())} {args.sampler.upper()} keypoints",
+    figure = _figure_bytes(
+        lambda f: comparison_figure(
+            f,
+            rgb,
+            points[mask[points[:, 1], points[:, 0]] > 0],
+            gt,
+            results,
+            title=f"{scene}: {int(mask.sum())} {args.sampler.upper()} keypoints",
+        )
     )
-    print(f"wrote {out}")
+    outputs.write(args.out, figure)
+    outputs.commit()
+    print(f"wrote {args.out}")
     return 0
 
 
 def _receptive_field(args: argparse.Namespace) -> int:
-    from ..completion.figures import receptive_field_figure
+    from ..completion.atomic_outputs import AtomicOutputs
+    from ..completion.figures import receptive_field_figure, require_matplotlib
     from ..completion.receptive_field import compare
 
     if args.size < 64 or args.size % 8:
         raise ValueError(f"--size must be a multiple of 8 and >= 64, got {args.size}")
-    out = Path(args.out)
-    _check_out_dir(out, "--out")
+    require_matplotlib()  # before the 17 s of work, not after it
+    with AtomicOutputs({args.out: "--out"}) as outputs:  # the folder too
+        return _receptive_field_run(args, outputs, compare, receptive_field_figure)
+
+
+def _receptive_field_run(args, outputs, compare, receptive_field_figure) -> int:
     cspn, sspn, ratio = compare(args.size, backend=args.backend)
     for f in (cspn, sspn):
         print(f"{f.name}: reaches {f.area} px (widest row {f.extent} px); 95% of the response in {f.mass_area} px")
@@ -330,6 +462,7 @@ def _receptive_field(args: argparse.Namespace) -> int:
     )
     if sspn.extent >= args.size:
         print(f"note: the SSPN field reaches the image border at --size {args.size}; a larger size measures it whole")
-    receptive_field_figure(out, [cspn, sspn], ratio=ratio)
-    print(f"wrote {out}")
+    outputs.write(args.out, _figure_bytes(lambda f: receptive_field_figure(f, [cspn, sspn], ratio=ratio)))
+    outputs.commit()
+    print(f"wrote {args.out}")
     return 0

@@ -1,9 +1,18 @@
-"""The ``sspn-ops`` command (also ``python -m sspn_ops``)."""
+"""The ``sspn-ops`` command (also ``python -m sspn_ops``).
+
+User errors never end in a traceback: argparse reports bad arguments; each command turns the
+library's errors into one line ``sspn-ops CMD: error: ...`` and exit status 2; and
+:func:`main` does the same, once for every command, for OS errors (a folder that is missing
+or read-only, a path that is a folder or under a file, a full disk) and says ``interrupted``
+(status 130) on Ctrl-C.
+"""
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -22,12 +31,14 @@ def _positive(value: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
     from ..backends.registry import BACKENDS
     from ..bench.harness import MODES
 
     parser = argparse.ArgumentParser(
         prog="sspn-ops", description="Fast dilated spatial propagation (Sparse SPN) for PyTorch."
     )
+    parser.add_argument("--version", action="version", version=f"sspn-ops {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser(
@@ -92,9 +103,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _bench(args: argparse.Namespace) -> int:
     import torch
 
-    from ..backends.registry import select_backend
-    from ..bench.harness import format_table, machine_description, run_comparison, to_dicts
-
     try:
         device = torch.device(args.device)
     except RuntimeError as exc:
@@ -104,6 +112,20 @@ def _bench(args: argparse.Namespace) -> int:
     if args.host_only:
         _print_call_costs(device, args)
         return 0
+    if not args.json:
+        return _bench_run(args, device, None)
+    from ..completion.atomic_outputs import AtomicOutputs
+
+    with AtomicOutputs({args.json: "--json"}) as json_out:  # checked before minutes of measuring
+        return _bench_run(args, device, json_out)
+
+
+def _bench_run(args: argparse.Namespace, device, json_out) -> int:
+    import torch
+
+    from ..backends.registry import select_backend
+    from ..bench.harness import format_table, machine_description, run_comparison, to_dicts
+
     if args.threads:
         torch.set_num_threads(args.threads)
     impls = args.impls or [select_backend(None, device).name, "reference", "compiled"]
@@ -146,9 +168,10 @@ def _bench(args: argparse.Namespace) -> int:
             f"warp first call on {dev} ({module}, {dtype}, kernel_size {config[0]}): {seconds:.2f} s "
             "(kernel build, or load from Warp's kernel cache)"
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"title": title, "results": to_dicts(results)}, f, indent=2)
+    if json_out is not None:
+        data = json.dumps({"title": title, "results": to_dicts(results)}, indent=2) + "\n"
+        json_out.write(args.json, data.encode())
+        json_out.commit()
     if not args.no_host:
         _print_call_costs(device, args)
     return 0
@@ -182,8 +205,36 @@ def _backends() -> int:
     return 0
 
 
+def os_error_message(exc: OSError) -> str:
+    """One line for an OS error: ``Permission denied: 'out/x.png'``, or the message of one raised
+    with its own text (``cannot write --out 'x': ...``), plus what to do for a full disk."""
+    if exc.strerror and exc.filename is not None:
+        message = f"{exc.strerror}: {str(exc.filename)!r}"
+        if exc.filename2 is not None:
+            message += f" -> {str(exc.filename2)!r}"
+    else:
+        message = exc.strerror or str(exc) or type(exc).__name__
+    message = message.splitlines()[0] if message else type(exc).__name__
+    if isinstance(exc, FileExistsError) and exc.filename is not None and not os.path.isdir(exc.filename):
+        message = f"{str(exc.filename)!r} is a file, where a folder is needed ({exc.strerror or 'File exists'})"
+    if exc.errno == errno.ENOSPC:
+        message += " (the disk is full: free some space or write elsewhere)"
+    return message
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except OSError as exc:
+        print(f"sspn-ops {args.command}: error: {os_error_message(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"sspn-ops {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "bench":
         return _bench(args)
     if args.command == "backends":

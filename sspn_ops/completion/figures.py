@@ -1,23 +1,26 @@
 """Figures: the demo's comparison, the receptive fields, and colour-mapped depth previews.
 
 matplotlib (Agg, no display needed) is imported inside the functions that draw, so importing
-this module costs nothing; the preview uses OpenCV's colour map only.
+this module costs nothing; the preview uses OpenCV only. The figure functions take a path or
+a binary file object (the CLI draws into memory and writes through
+:class:`sspn_ops.completion.atomic_outputs.AtomicOutputs`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import BinaryIO, Optional, Sequence, Union
 
 import numpy as np
 
 PathLike = Union[str, Path]
+Target = Union[str, Path, BinaryIO]
 
 
 def _pyplot():
     try:
         import matplotlib
-    except ImportError as exc:  # pragma: no cover - depends on the environment
+    except ImportError as exc:
         raise ImportError("figures need matplotlib: pip install matplotlib (or 'sspn_ops[complete]')") from exc
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
@@ -25,8 +28,43 @@ def _pyplot():
     return plt
 
 
-def depth_preview(depth: np.ndarray, *, vmin: Optional[float] = None, vmax: Optional[float] = None) -> np.ndarray:
-    """(H,W) metres -> (H,W,3) uint8 BGR image (OpenCV's turbo map, near = blue); 0 stays black."""
+def require_matplotlib() -> None:
+    """ImportError (with what to install) now if matplotlib is missing, rather than after the work."""
+    _pyplot()
+
+
+def _save(fig, target: Target, dpi: int):
+    plt = _pyplot()
+    if hasattr(target, "write"):
+        fig.savefig(target, dpi=dpi, format="png")
+        out = target
+    else:
+        out = Path(target)
+        fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """(H,W) or (H,W,3) BGR uint8/uint16 image -> PNG file bytes (OpenCV)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise ValueError("OpenCV could not encode the image as PNG")
+    return buf.tobytes()
+
+
+def depth_preview(
+    depth: np.ndarray, *, vmin: Optional[float] = None, vmax: Optional[float] = None, colorbar: bool = False
+) -> np.ndarray:
+    """(H,W) metres -> (H,W,3) uint8 BGR image (OpenCV's turbo map, near = blue); 0 stays black.
+
+    The colours span ``vmin..vmax`` (default: the valid depth's min..max). With ``colorbar=True``
+    a strip on the right (the depth itself stays pixel for pixel at the left, (H,W)) shows the
+    colour scale with its depths in metres and ``depth LO to HI m``, the valid pixels' range
+    (where the image is tall enough for the text).
+    """
     import cv2
 
     d = np.asarray(depth, np.float64)
@@ -36,11 +74,54 @@ def depth_preview(depth: np.ndarray, *, vmin: Optional[float] = None, vmax: Opti
     scaled = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
     out = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     out[~valid] = 0
-    return out
+    if not colorbar:
+        return out
+    range_ = (float(d[valid].min()), float(d[valid].max())) if valid.any() else None
+    return np.concatenate([out, _colorbar_strip(out.shape[0], lo, hi, range_)], axis=1)
+
+
+def _colorbar_strip(height: int, lo: float, hi: float, valid_range: Optional[tuple[float, float]]) -> np.ndarray:
+    """A white (height, w, 3) BGR strip: a vertical turbo bar, far at the top, with labelled
+    ticks in metres, and the valid depth range written vertically beside it."""
+    import cv2
+
+    font, white, black = cv2.FONT_HERSHEY_SIMPLEX, 255, (0, 0, 0)
+    fs = float(np.clip(height / 700.0, 0.3, 0.8))  # font scale: readable at 96 px and at 1080 px
+    th = 1 if fs < 0.6 else 2
+    (_, text_h), _ = cv2.getTextSize("0", font, fs, th)
+    pad = max(4, text_h)
+    top, bottom = pad + text_h // 2, height - pad - text_h // 2
+    span = max(hi - lo, 0.0)
+    digits = 0 if span >= 20 else 1 if span >= 2 else 2 if span >= 0.2 else 3
+    n_ticks = int(np.clip((bottom - top) // (3 * text_h), 1, 4)) + 1  # 2..5 labels, never overlapping
+    ticks = [lo + (hi - lo) * i / (n_ticks - 1) for i in range(n_ticks)]
+    labels = [f"{t:.{digits}f} m" for t in ticks]
+    label_w = max(cv2.getTextSize(t, font, fs, th)[0][0] for t in labels)
+    fine = min(digits + 1, 3)
+    title = f"depth {valid_range[0]:.{fine}f} to {valid_range[1]:.{fine}f} m" if valid_range else "no depth"
+    (title_w, title_h), _ = cv2.getTextSize(title, font, fs, th)
+    bar_w = max(8, int(round(text_h * 1.2)))
+    width = pad + bar_w + pad // 2 + label_w + pad + title_h + pad
+    strip = np.full((height, width, 3), white, np.uint8)
+    if bottom > top:
+        ramp = np.linspace(255, 0, bottom - top).astype(np.uint8)[:, None]  # far (hi) at the top
+        bar = cv2.applyColorMap(np.repeat(ramp, bar_w, 1), cv2.COLORMAP_TURBO)
+        strip[top:bottom, pad : pad + bar_w] = bar
+    for t, text in zip(ticks, labels):
+        y = int(round(bottom - (t - lo) / max(hi - lo, 1e-9) * (bottom - top))) if hi > lo else bottom
+        cv2.line(strip, (pad + bar_w, y), (pad + bar_w + pad // 3, y), black, 1)
+        cv2.putText(strip, text, (pad + bar_w + pad // 2, y + text_h // 2), font, fs, black, th, cv2.LINE_AA)
+    # the range, rotated to run up the right edge (drawn horizontally, then turned)
+    if title_w + 2 * pad <= height:
+        canvas = np.full((title_h + pad, height, 3), white, np.uint8)
+        x0 = (height - title_w) // 2
+        cv2.putText(canvas, title, (x0, title_h), font, fs, black, th, cv2.LINE_AA)
+        strip[:, width - title_h - pad : width] = cv2.rotate(canvas, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    return strip
 
 
 def comparison_figure(
-    path: PathLike,
+    path: Target,
     rgb: np.ndarray,
     points: np.ndarray,
     gt: np.ndarray,
@@ -81,13 +162,10 @@ def comparison_figure(
     fig.colorbar(err_im, ax=axes[1, :].tolist(), shrink=0.9, label="|error| (m)")
     if title:
         fig.suptitle(title, fontsize=10)
-    out = Path(path)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi)
 
 
-def receptive_field_figure(path: PathLike, fields: Sequence, *, ratio: float, dpi: int = 80) -> Path:
+def receptive_field_figure(path: Target, fields: Sequence, *, ratio: float, dpi: int = 80) -> Path:
     """Saves log10 of each impulse response (same axes, same colour scale) side by side."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(fields), figsize=(4.2 * len(fields), 4.4), squeeze=False, constrained_layout=True)
@@ -104,7 +182,4 @@ def receptive_field_figure(path: PathLike, fields: Sequence, *, ratio: float, dp
         f"area ratio {ratio:.0f}x",
         fontsize=10,
     )
-    out = Path(path)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi)

@@ -60,12 +60,14 @@ def _check_max_points(max_points: object, name: str = "max_points") -> int:
     return int(max_points)
 
 
-def _strongest(keypoints, max_points: int, shape: tuple[int, int]) -> np.ndarray:
+def _strongest(keypoints, max_points: int, shape: tuple[int, int], allowed: Optional[np.ndarray] = None) -> np.ndarray:
     """Keypoints -> unique integer pixels, strongest response first, ties broken by position.
 
     Sorting on (-response, y, x) rather than trusting the detector's order makes the result
     deterministic across OpenCV builds and thread counts; several keypoints (SIFT's
     orientations, nearby scales) can round to one pixel, and we keep that pixel once.
+    ``allowed`` (H,W) bool: pixels outside it are dropped after rounding (OpenCV's mask test
+    rounds x.5 up, numpy to even, so a sub-pixel keypoint on the mask's edge can land outside).
     """
     H, W = shape
     if not keypoints:
@@ -73,30 +75,55 @@ def _strongest(keypoints, max_points: int, shape: tuple[int, int]) -> np.ndarray
     pts = np.array([kp.pt for kp in keypoints], np.float64)
     resp = np.array([kp.response for kp in keypoints], np.float64)
     xy = np.clip(np.rint(pts), 0, [W - 1, H - 1]).astype(np.int64)
+    if allowed is not None:
+        keep = allowed[xy[:, 1], xy[:, 0]]
+        xy, resp = xy[keep], resp[keep]
     order = np.lexsort((xy[:, 0], xy[:, 1], -resp))
     xy = xy[order]
     _, first = np.unique(xy[:, 1] * W + xy[:, 0], return_index=True)
     return xy[np.sort(first)][:max_points]
 
 
-def sift_keypoints(rgb: ArrayLike, max_points: int = 800, *, mask: Optional[ArrayLike] = None) -> np.ndarray:
+#: OpenCV's default SIFT contrast threshold.
+SIFT_CONTRAST_THRESHOLD = 0.04
+
+
+def sift_keypoints(
+    rgb: ArrayLike,
+    max_points: int = 800,
+    *,
+    mask: Optional[ArrayLike] = None,
+    contrast_threshold: float = SIFT_CONTRAST_THRESHOLD,
+) -> np.ndarray:
     """SIFT keypoints of the grayscale image (OpenCV), strongest first, at most ``max_points``.
 
     Args:
         rgb: (H,W,3) RGB or (H,W) gray image, uint8 or float in [0, 1].
         max_points: cap on the number of points (the paper uses 800).
         mask: optional (H,W) array; only pixels where it is nonzero are eligible (e.g. where
-            the ground-truth depth is valid).
+            the ground-truth depth is valid: then every point returned has depth, and there
+            are ``max_points`` of them whenever the detector finds that many there).
+        contrast_threshold: SIFT's ``contrastThreshold`` (OpenCV's default 0.04); lower finds
+            weaker keypoints too, after the strong ones (the order is by response), e.g. to
+            fill ``max_points`` inside a sparse mask.
 
     Returns:
         (N,2) int64 array of (x, y) pixel coordinates, N <= max_points, unique, deterministic.
     """
     n = _check_max_points(max_points)
+    if (
+        isinstance(contrast_threshold, bool)
+        or not isinstance(contrast_threshold, (int, float))
+        or contrast_threshold < 0
+    ):
+        raise ValueError(f"contrast_threshold must be a number >= 0, got {contrast_threshold!r}")
     gray = to_gray_uint8(rgb)
     cv2 = _cv2()
     # Detect without OpenCV's own cap: its nfeatures cut keeps ties in an unspecified order.
-    keypoints = cv2.SIFT_create().detect(gray, _mask_u8(mask, gray.shape))
-    return _strongest(keypoints, n, gray.shape)
+    allowed = None if mask is None else _check_mask(mask, gray.shape)
+    sift = cv2.SIFT_create(contrastThreshold=float(contrast_threshold))
+    keypoints = sift.detect(gray, None if allowed is None else allowed.astype(np.uint8) * 255)
+    return _strongest(keypoints, n, gray.shape, allowed)
 
 
 def fast_keypoints(
@@ -111,10 +138,11 @@ def fast_keypoints(
         raise ValueError(f"threshold must be an integer in 0..255, got {threshold!r}")
     gray = to_gray_uint8(rgb)
     cv2 = _cv2()
+    allowed = None if mask is None else _check_mask(mask, gray.shape)
     keypoints = cv2.FastFeatureDetector_create(threshold=int(threshold), nonmaxSuppression=True).detect(
-        gray, _mask_u8(mask, gray.shape)
+        gray, None if allowed is None else allowed.astype(np.uint8) * 255
     )
-    return _strongest(keypoints, n, gray.shape)
+    return _strongest(keypoints, n, gray.shape, allowed)
 
 
 def uniform_points(
@@ -174,7 +202,3 @@ def _check_mask(mask: ArrayLike, shape: tuple[int, int]) -> np.ndarray:
     if m.shape != tuple(shape):
         raise ValueError(f"mask must have the image's shape {tuple(shape)}, got {m.shape}")
     return m != 0
-
-
-def _mask_u8(mask: Optional[ArrayLike], shape: tuple[int, int]) -> Optional[np.ndarray]:
-    return None if mask is None else _check_mask(mask, shape).astype(np.uint8) * 255
