@@ -87,7 +87,9 @@ def test_imports_go_down(path):
 )
 def test_no_private_names_cross_modules(path):
     for target, names, line in imports_of(path):
-        private = [n for n in names if n.startswith("_") and n != "_C"]
+        private = [
+            n for n in names if n.startswith("_") and n != "_C" and not (n.startswith("__") and n.endswith("__"))
+        ]
         assert not private, f"{path.relative_to(ROOT)}:{line} imports private {private} from {target}"
     if path.is_relative_to(ROOT / "benchmarks"):
         for target, _, line in imports_of(path):
