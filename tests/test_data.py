@@ -1,6 +1,5 @@
 """Data loaders on small files written here: NYUv2 h5, KITTI folders (both layouts), a generic folder."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -323,3 +322,18 @@ def test_real_nyu_frames_load(real_data):
     item = ds[0]
     assert item["gt"].shape == (1, 416, 544)
     assert 100 < item["mask"].sum() <= 800
+
+
+def test_folder_of_8_bit_depth_needs_its_scale(tmp_path):
+    import cv2
+
+    from sspn_ops.training.data import RGBDFolder
+
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    cv2.imwrite(str(tmp_path / "rgb" / "0.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "depth" / "0.png"), np.full((8, 8), 200, np.uint8))
+    with pytest.raises(ValueError, match=r"8-bit.*depth_scale \(--depth-scale\)"):
+        RGBDFolder(tmp_path).load(0)
+    _, gt, _ = RGBDFolder(tmp_path, depth_scale=50).load(0)
+    assert np.allclose(gt, 4.0)

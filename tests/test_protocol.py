@@ -34,7 +34,7 @@ CKPT = dict(data="nyu", sampling="random", points=100, crop=(416, 544), size=(20
             dict(sampling="lidar", crop=(240, 1216), max_depth=90.0, eval_max_depth=None),
             {"data": "option", "crop": "default"},
         ),
-        ({"data": "folder"}, None, None, dict(crop=None, depth_scale=1000.0), {}),
+        ({"data": "folder"}, None, None, dict(crop=None, depth_scale=None), {}),
         # an explicit option beats the preset, the rest stays the preset's
         ({"points": 200}, "nlspn", None, dict(NLSPN, points=200), {"points": "option", "crop": "protocol nlspn"}),
         ({"crop": None}, "sspn", None, dict(SSPN, crop=None), {"crop": "option"}),

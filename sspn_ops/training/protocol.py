@@ -85,7 +85,9 @@ def dataset_defaults(data: str) -> dict:
         crop=CROP[data],
         max_depth=MAX_DEPTH[data],
         eval_max_depth=None,
-        depth_scale=1000.0,
+        # None: millimetres for 16-bit files, and an error for 8-bit ones (read_depth), which
+        # would otherwise read as a scene 0-0.25 m deep.
+        depth_scale=None,
     )
 
 
@@ -157,7 +159,11 @@ def format_value(name: str, values: Mapping[str, Any]) -> str:
     if name == "points":
         return "every LiDAR return" if values["sampling"] == "lidar" else f"at most {value}"
     if name == "depth_scale":
-        return f"{value:g} units per metre"
+        return (
+            "1000 units per metre for 16-bit files (8-bit: give --depth-scale)"
+            if value is None
+            else (f"{value:g} units per metre")
+        )
     return str(value)
 
 

@@ -25,10 +25,12 @@ def _number(p: Path):
 
 
 class RGBDFolder(DepthFrames):
-    """Args: ``root`` with ``rgb/`` and ``depth/``; ``depth_scale`` (1000: mm); the rest as
-    :class:`DepthFrames` (no crop by default)."""
+    """Args: ``root`` with ``rgb/`` and ``depth/``; ``depth_scale``, units per metre of integer
+    depth images (None: 1000, millimetres, for 16-bit files; 8-bit files must say theirs, as
+    they hold no depth range a millimetre reading would fit); the rest as :class:`DepthFrames`
+    (no crop by default)."""
 
-    def __init__(self, root: Union[str, os.PathLike], *, depth_scale: Union[str, float] = 1000.0, **kwargs):
+    def __init__(self, root: Union[str, os.PathLike], *, depth_scale: Union[str, float, None] = None, **kwargs):
         super().__init__(**kwargs)
         root = Path(root)
         for sub in ("rgb", "depth"):
@@ -56,11 +58,11 @@ class RGBDFolder(DepthFrames):
         # Predictions in the folder's own convention: .npy metres if its depth maps are, else
         # uint16 PNGs with its scale.
         npy = all(d.suffix.lower() == ".npy" for _, d in self.pairs)
-        self.prediction_scale = None if npy else parse_depth_scale(depth_scale)
+        self.prediction_scale = None if npy else (parse_depth_scale(depth_scale) or 1000.0)
 
     def load(self, index: int):
         rgb_path, depth_path = self.pairs[index]
-        rgb, gt = read_rgb(rgb_path), read_depth(depth_path, self.depth_scale)
+        rgb, gt = read_rgb(rgb_path), read_depth(depth_path, self.depth_scale, scale_name="depth_scale (--depth-scale)")
         if gt.shape != rgb.shape[:2]:
             raise ValueError(
                 f"{depth_path.name} is {gt.shape[1]}x{gt.shape[0]} but {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}"
