@@ -244,7 +244,7 @@ def _check_kitti_options(args: argparse.Namespace, data: str) -> None:
 def run_training_command(args: argparse.Namespace) -> int:
     try:
         return _train(args) if args.command == "train" else _eval(args)
-    except (ValueError, TypeError, FileNotFoundError, ImportError, RuntimeError, KeyError) as exc:
+    except (ValueError, TypeError, ImportError, RuntimeError, KeyError) as exc:  # OS errors: cli.main
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"sspn-ops {args.command}: error: {message}", file=sys.stderr)
         return 2
