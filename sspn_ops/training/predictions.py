@@ -19,6 +19,8 @@ from typing import Optional, Union
 import numpy as np
 from torch import Tensor
 
+from ..completion.atomic_outputs import AtomicOutputs
+
 PathLike = Union[str, os.PathLike]
 
 
@@ -42,17 +44,14 @@ def encode_depth(depth: np.ndarray, scale: Optional[float]) -> bytes:
 
 
 def write_atomic(path: PathLike, data: bytes) -> Path:
-    """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename
+    (:class:`~sspn_ops.completion.atomic_outputs.AtomicOutputs` with one file): a failed or
+    interrupted write leaves the previous file, never a truncated one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with AtomicOutputs([path]) as out:
+        out.write(path, data)
+        out.commit()
     return path
 
 
