@@ -202,3 +202,90 @@ def test_half_precision_is_computed_in_float32(backend, dtype):
     assert (out.double() - exact).abs().max() <= (same.double() - exact).abs().max() + torch.finfo(dtype).eps
     grads = torch.autograd.grad(out.float().sum(), half)
     assert all(g.dtype == dtype and torch.isfinite(g).all() for g in grads)
+
+
+# (batch, window position, component (0: dy, 1: dx), row, column) of the offsets made non-finite:
+# two samples of one pixel, one of another, and one in the other image.
+NON_FINITE_AT = [(0, 2, 0, 1, 3), (0, 6, 1, 1, 3), (0, 4, 1, 3, 0), (1, 0, 0, 4, 5)]
+
+
+def _non_finite_case(value, C=2):
+    x, aff, off, sparse, sw = _inputs(3, C=C)
+    for b, pos, comp, r, c in NON_FINITE_AT:
+        off[b, 2 * pos + comp, r, c] = value
+    pixels = torch.zeros(x.shape[0], 1, *x.shape[2:], dtype=torch.bool)
+    samples = torch.zeros(aff.shape, dtype=torch.bool)
+    for b, pos, _, r, c in NON_FINITE_AT:
+        pixels[b, 0, r, c] = True
+        samples[b, pos, r, c] = True
+    return (x, aff, off, sparse, sw), pixels.expand_as(x), samples
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")], ids=["nan", "+inf", "-inf"])
+def test_non_finite_offsets_give_nan_exactly_at_their_pixels(backend, value, deterministic):
+    """The contract (docs/design.md, "The op"): a sample at a NaN or ±Inf offset is NaN, so is
+    its pixel after the step; it reads no pixel, so x's and the offsets' gradients stay finite
+    after one step, and the affinity's gradient is NaN exactly at those samples."""
+    (x, aff, off, _, _), pixels, samples = _non_finite_case(value)
+    ts = [t.requires_grad_() for t in (x, aff, off)]
+    out = deformable_propagate(*ts, iterations=1, backend=backend)
+    assert torch.equal(torch.isnan(out), pixels)
+    assert torch.isfinite(out[~pixels]).all()
+    g = torch.randn_like(out)
+    gx, ga, go = torch.autograd.grad(out, ts, g)
+    assert torch.isfinite(gx).all() and torch.isfinite(go).all()
+    assert torch.equal(torch.isnan(ga), samples) and torch.isfinite(ga[~samples]).all()
+    bad_offsets = samples.repeat_interleave(2, dim=1)
+    assert go[bad_offsets].abs().max() == 0
+    if backend != "reference":
+        ref = deformable_propagate(*ts, iterations=1, backend="reference")
+        torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, equal_nan=True)
+        for a, b in zip((gx, ga, go), torch.autograd.grad(ref, ts, g)):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-10, equal_nan=True)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("inject", ["before", "after"])
+def test_non_finite_offsets_over_several_steps_backward_runs(backend, inject, deterministic):
+    """Over several steps the NaN spreads as a NaN in x does; the backward still runs (no index
+    made from a NaN, nothing read or written out of bounds) and agrees with the reference."""
+    (x, aff, off, sparse, sw), pixels, _ = _non_finite_case(float("nan"), C=1)
+    ts = [t.requires_grad_() for t in (x, aff, off, sparse, sw)]
+    kw = dict(iterations=3, sparse=ts[3], sparse_weight=ts[4], inject=inject)
+    out = deformable_propagate(*ts[:3], backend=backend, **kw)
+    assert torch.isnan(out[pixels]).all() and torch.isfinite(out).any()
+    grads = torch.autograd.grad(out, ts, torch.ones_like(out))
+    ref = deformable_propagate(*ts[:3], backend="reference", **kw)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, equal_nan=True)
+    for a, b in zip(grads, torch.autograd.grad(ref, ts, torch.ones_like(ref))):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10, equal_nan=True)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("value", [1e30, -1e30, 3e9], ids=["1e30", "-1e30", "3e9"])
+def test_finite_offsets_far_outside_read_zero(backend, value):
+    """A finite offset beyond any integer range (its floor would not convert to int) reads 0."""
+    (x, aff, off, _, _), _, _ = _non_finite_case(value)
+    ts = [t.requires_grad_() for t in (x, aff, off)]
+    out = deformable_propagate(*ts, iterations=2, backend=backend)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, _loop(x.detach(), aff.detach(), off.detach(), 3, 1, 2), rtol=0, atol=1e-12)
+    assert all(torch.isfinite(g).all() for g in torch.autograd.grad(out.sum(), ts))
+
+
+@pytest.mark.parametrize("backend", FAST)
+def test_nan_in_x_spreads_as_in_the_reference(backend, deterministic):
+    """A NaN pixel reaches the samples whose corners inside the image read it, on every
+    backend alike (a corner outside reads nothing, even where its clamped index is that pixel)."""
+    x, aff, off, sparse, sw = _inputs(3, H=6, W=7)
+    x[0, 0, 0, 0] = float("nan")  # a corner pixel: clamped indices of outside corners land on it
+    x[1, 0, 3, 6] = float("nan")
+    ts = [t.requires_grad_() for t in (x, aff, off)]
+    out = deformable_propagate(*ts, iterations=2, backend=backend)
+    ref = deformable_propagate(*ts, iterations=2, backend="reference")
+    assert torch.isnan(ref).any() and not torch.isnan(ref).all()
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, equal_nan=True)
+    g = torch.ones_like(out)
+    for a, b in zip(torch.autograd.grad(out, ts, g), torch.autograd.grad(ref, ts, g)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10, equal_nan=True)

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <memory>
 #include <vector>
 
@@ -25,16 +26,37 @@ struct Dims {
         d(c.dilation) {}
 };
 
+// Where window position pos of pixel (r, col) of image b samples: its window offset (in int64;
+// contract.max_dilation keeps it within int32 for the other backends) plus the learned offset.
+template <typename T>
+inline void sample_position(const Dims& D, const T* offset, int64_t b, int64_t r, int64_t col, int pos, T& py, T& px) {
+  const int64_t o = (b * 2 * D.kk + 2 * pos) * D.P + r * D.W + col;
+  py = static_cast<T>(r + static_cast<int64_t>(pos / D.k - D.k / 2) * D.d) + offset[o];
+  px = static_cast<T>(col + static_cast<int64_t>(pos % D.k - D.k / 2) * D.d) + offset[o + D.P];
+}
+
 // The sample positions do not change from step to step (the offsets are fixed), so they are
 // computed once per call: per (pixel, window position) the four corner indices within the
 // plane (-1 outside) and the fractional parts, from which the weights follow.
+//
+// A sample whose position is NaN or +-Inf (a non-finite offset) is NaN, the contract of
+// docs/design.md, "The op". It is checked here, once per sample and call, never in the step
+// loops, and no index is ever made from it (converting a NaN to an integer is undefined
+// behaviour):
+// - the forward's table gives it NaN fractions and one corner, pixel 0 of the plane, so the
+//   gather computes NaN * plane[0] = NaN with no branch of its own;
+// - the backward's table (for_backward) gives it no corner and zero fractions, so the hot loops
+//   see a sample that reads nothing (no gradient to the state or the offset, as the reference),
+//   and mark_nan_affinity_grads then sets its affinity gradient to NaN (its value is NaN
+//   whatever the affinity), once, after the steps.
 template <typename T>
 struct SampleTable {
   int32_t* idx;  // (B*P*kk, 4)
   T* frac;       // (B*P*kk, 2): ly, lx
   std::unique_ptr<Workspace> mem;
+  std::vector<char> nan_rows;  // per (b, row): whether a sample of that row is NaN
 
-  SampleTable(const Dims& D, const T* offset, int num_threads) {
+  SampleTable(const Dims& D, const T* offset, int num_threads, bool for_backward) : nan_rows(D.B * D.H, 0) {
     const int64_t count = D.B * D.P * D.kk;
     mem = std::make_unique<Workspace>(count * (4 * sizeof(int32_t) + 2 * sizeof(T)) + 64);
     frac = static_cast<T*>(mem->data());
@@ -44,12 +66,22 @@ struct SampleTable {
         const int64_t b = row / D.H, r = row % D.H;
         for (int64_t col = 0; col < D.W; ++col)
           for (int pos = 0; pos < D.kk; ++pos) {
-            const int64_t o = (b * 2 * D.kk + 2 * pos) * D.P + r * D.W + col;
-            const T py = static_cast<T>(r + (pos / D.k - D.k / 2) * D.d) + offset[o];
-            const T px = static_cast<T>(col + (pos % D.k - D.k / 2) * D.d) + offset[o + D.P];
+            T py, px;
+            sample_position(D, offset, b, r, col, pos, py, px);
+            const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
+            if (!(std::isfinite(py) && std::isfinite(px))) {
+              nan_rows[row] = 1;  // each row is one thread's
+              frac[2 * e] = frac[2 * e + 1] = for_backward ? T(0) : std::numeric_limits<T>::quiet_NaN();
+              idx[4 * e] = for_backward ? -1 : 0;
+              idx[4 * e + 1] = idx[4 * e + 2] = idx[4 * e + 3] = -1;
+              continue;
+            }
+            // A finite position far outside reads nothing; clamped to just outside, its floor
+            // always converts to an integer (a float beyond int64's range would not).
+            py = std::min(std::max(py, T(-2)), static_cast<T>(D.H + 1));
+            px = std::min(std::max(px, T(-2)), static_cast<T>(D.W + 1));
             const T fy = std::floor(py), fx = std::floor(px);
             const int64_t y0 = static_cast<int64_t>(fy), x0 = static_cast<int64_t>(fx);
-            const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
             frac[2 * e] = py - fy;
             frac[2 * e + 1] = px - fx;
             for (int a = 0; a < 2; ++a)
@@ -63,7 +95,23 @@ struct SampleTable {
     });
   }
 
-  // Weights of the four corners of sample e (zero where the corner is outside).
+  // grad_affinity (B,kk,H,W) = NaN at every NaN sample: a pass over the rows that have one.
+  void mark_nan_affinity_grads(const Dims& D, const T* offset, T* grad_affinity) const {
+    for (int64_t row = 0; row < D.B * D.H; ++row) {
+      if (!nan_rows[row]) continue;
+      const int64_t b = row / D.H, r = row % D.H;
+      for (int64_t col = 0; col < D.W; ++col)
+        for (int pos = 0; pos < D.kk; ++pos) {
+          T py, px;
+          sample_position(D, offset, b, r, col, pos, py, px);
+          if (!(std::isfinite(py) && std::isfinite(px)))
+            grad_affinity[(b * D.kk + pos) * D.P + r * D.W + col] = std::numeric_limits<T>::quiet_NaN();
+        }
+    }
+  }
+
+  // Weights of the four corners of sample e (zero where the corner is outside; NaN at the one
+  // corner of a NaN sample).
   void weights(int64_t e, T w[4]) const {
     const T ly = frac[2 * e], lx = frac[2 * e + 1];
     const int32_t* id = idx + 4 * e;
@@ -144,7 +192,7 @@ void deformable_forward(const DeformableConfig& cfg, const DeformableForward<T>&
   T* bufY = bufS + D.n;
   T* bufP = bufY + D.n;
   const bool before = cfg.has_sparse && cfg.inject_before, after = cfg.has_sparse && !cfg.inject_before;
-  const SampleTable<T> tab(D, buf.offset, num_threads);
+  const SampleTable<T> tab(D, buf.offset, num_threads, false);
   const T* prev = buf.x;  // what step t reads before its own blend: x, or step t-1's output
   for (int t = 0; t < T_; ++t) {
     T* S = buf.states ? buf.states + t * D.n : bufS;
@@ -184,7 +232,7 @@ void deformable_backward(const DeformableConfig& cfg, const DeformableBackward<T
   T* part = gS + D.n;                      // kChunks partial scatters per plane
   std::memcpy(g, buf.grad_out, sizeof(T) * D.n);
   const T* sw = buf.sparse_weight;
-  const SampleTable<T> tab(D, buf.offset, num_threads);
+  const SampleTable<T> tab(D, buf.offset, num_threads, true);
   for (int t = T_ - 1; t >= 0; --t) {
     const T* S = buf.states + t * D.n;
     const T* y = buf.states + (T_ + t) * D.n;
@@ -323,6 +371,7 @@ void deformable_backward(const DeformableConfig& cfg, const DeformableBackward<T
       });
     }
   }
+  tab.mark_nan_affinity_grads(D, buf.offset, buf.grad_affinity);
 }
 
 template void deformable_forward<float>(const DeformableConfig&, const DeformableForward<float>&, int);

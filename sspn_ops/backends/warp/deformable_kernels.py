@@ -36,15 +36,28 @@ def kernels(dtype, k: int) -> dict:
     half = k // 2
 
     @wp.func
-    def sample_cell(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, P: int, d: int):
+    def sample_cell(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, H: int, W: int, d: int):
         """The bilinear cell of window position `pos` of pixel (r, col), sampled at
-        p + p_pos + offset: its top-left corner (y0, x0) and the fractions (ly, lx)."""
+        p + p_pos + offset: its top-left corner (y0, x0), the fractions (ly, lx), and 1 where
+        the position is NaN or +-Inf (docs/design.md, "The op": the sample is NaN). Such a
+        cell is placed at (-2, -2), all four corners outside, so no index is made from a NaN
+        (its conversion to int is undefined) and no scatter or CSR entry comes from it; a
+        finite position far outside is clamped to just outside, where int() cannot overflow.
+        r + (pos//k - half)*d fits in int32: contract.max_dilation."""
+        P = H * W
         o = (b * 2 * kk + 2 * pos) * P + pix
         py = dtype(r + (pos // k - half) * d) + off[o]
         px = dtype(col + (pos % k - half) * d) + off[o + P]
+        bad = 0
+        if not (wp.isfinite(py) and wp.isfinite(px)):
+            bad = 1
+            py = dtype(-2.0)
+            px = dtype(-2.0)
+        py = wp.clamp(py, dtype(-2.0), dtype(H + 1))
+        px = wp.clamp(px, dtype(-2.0), dtype(W + 1))
         fy = wp.floor(py)
         fx = wp.floor(px)
-        return int(fy), int(fx), py - fy, px - fx
+        return int(fy), int(fx), py - fy, px - fx, bad
 
     @wp.func
     def corner_weights(c: int, ly: dtype, lx: dtype):
@@ -85,6 +98,7 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
+        nan = dtype(wp.nan)
         s = zero
         if blend != 0:
             s = sw[b * P + pix]
@@ -92,7 +106,7 @@ def kernels(dtype, k: int) -> dict:
             plane = s_base + (b * C + ch) * P
             acc = zero
             for pos in range(kk):
-                y0, x0, ly, lx = sample_cell(off, b, pix, r, col, pos, P, d)
+                y0, x0, ly, lx, bad = sample_cell(off, b, pix, r, col, pos, H, W, d)
                 v = zero
                 for c in range(4):
                     yy = y0 + c // 2
@@ -101,7 +115,7 @@ def kernels(dtype, k: int) -> dict:
                     ok = corner_ok(yy, xx, H, W)
                     val = S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)]
                     v += wp.where(ok != 0, wy * wx * val, zero)
-                acc += aff[(b * kk + pos) * P + pix] * v
+                acc += aff[(b * kk + pos) * P + pix] * wp.where(bad != 0, nan, v)
             i = (b * C + ch) * P + pix
             if write_y != 0:
                 y[y_base + i] = acc
@@ -137,7 +151,9 @@ def kernels(dtype, k: int) -> dict:
         zero = dtype(0.0)
         one = dtype(1.0)
         for pos in range(kk):
-            y0, x0, ly, lx = sample_cell(off, b, pix, r, col, pos, P, d)
+            # A NaN sample (bad) reads no corner: it scatters nothing and its offset gradient
+            # is 0, but its value is NaN whatever the affinity, so is dL/da.
+            y0, x0, ly, lx, bad = sample_cell(off, b, pix, r, col, pos, H, W, d)
             a = aff[(b * kk + pos) * P + pix]
             g_a = zero
             g_y = zero
@@ -164,7 +180,7 @@ def kernels(dtype, k: int) -> dict:
                 g_a += hv * v
                 g_y += hv * a * vy
                 g_x += hv * a * vx
-            ga[(b * kk + pos) * P + pix] += g_a
+            ga[(b * kk + pos) * P + pix] += wp.where(bad != 0, dtype(wp.nan), g_a)
             go[(b * 2 * kk + 2 * pos) * P + pix] += g_y
             go[(b * 2 * kk + 2 * pos + 1) * P + pix] += g_x
 
@@ -188,7 +204,7 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         for pos in range(kk):
-            y0, x0, _ly, _lx = sample_cell(off, b, pix, r, col, pos, P, d)
+            y0, x0, _ly, _lx, _bad = sample_cell(off, b, pix, r, col, pos, H, W, d)  # bad: no corner inside
             for c in range(4):
                 yy = y0 + c // 2
                 xx = x0 + c % 2
@@ -257,7 +273,7 @@ def kernels(dtype, k: int) -> dict:
             src = sp // kk - b * P
             r = src // W
             col = src - r * W
-            _y0, _x0, ly, lx = sample_cell(off, b, src, r, col, pos, P, d)
+            _y0, _x0, ly, lx, _bad = sample_cell(off, b, src, r, col, pos, H, W, d)  # listed: finite
             wy, wx = corner_weights(c, ly, lx)
             w[slot] = aff[(b * kk + pos) * P + src] * wy * wx
             ent[slot] = src
