@@ -3,9 +3,10 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
-from propagate_cases import Case, make_inputs
+from propagate_cases import Case, call, fast_backends, make_inputs, tensors
 
 from sspn_ops import dilated_propagate, reference
 from sspn_ops.backends.registry import BACKENDS, select_backend
@@ -247,3 +248,156 @@ def test_numpy_entry_points_compute_what_the_op_computes():
         x.numpy(), aff.numpy(), off.numpy(), s.numpy(), w.numpy(), out.numpy(), None, 3, 1, 3, "before", 1
     )
     assert torch.equal(out, deformable_propagate(x, aff, off, iterations=3, sparse=s, sparse_weight=w, backend="cpu"))
+
+
+# The bounds of the integer options (spec/contract.py, max_dilation): every backend's index
+# arithmetic is 32-bit, and the C++ bindings take C ints. The good call is a 6x5 image, k = 3.
+BOUNDS = [
+    (dict(dilation=2**31), r"dilation must be in \[1, 2147483647\], got 2147483648"),
+    (dict(dilation=2**63), r"dilation must be in \[1, 2147483647\], got 9223372036854775808"),
+    (dict(iterations=2**31), r"iterations must be in \[0, 2147483647\], got 2147483648"),
+    (
+        dict(dilation=2**31 - 6),
+        r"dilation must be in \[1, 2147483641\] for kernel_size=3 and a 6x5 image \(the kernels index neighbours in "
+        r"32-bit ints: dilation\*\(kernel_size//2\) \+ max\(H, W\) must be <= 2\^31-1\), got 2147483642",
+    ),
+    (
+        dict(kernel_size=5, dilation=2**30, affinity=torch.zeros(2, 24, 6, 5)),
+        r"dilation must be in \[1, 1073741820\] for kernel_size=5 and a 6x5 image .* got 1073741824",
+    ),
+    (
+        dict(kernel_size=15, dilation=2**29, affinity=torch.zeros(2, 224, 6, 5)),
+        r"dilation must be in \[1, 306783377\] for kernel_size=15 and a 6x5 image .* got 536870912",
+    ),
+    (dict(dilation=np.float64(2.0)), r"dilation must be an int, got .*2\.0.* of type float64"),
+    (dict(iterations=np.bool_(True)), r"iterations must be an int, got .*True.* of type bool"),
+]
+BOUND_CALLS = [
+    (n, fn, b) for n, fn in (("public", dilated_propagate), ("reference", reference.dilated_propagate)) for b in BOUNDS
+]
+
+
+@pytest.mark.parametrize("name,fn,bad", BOUND_CALLS, ids=[f"{n}-{b[1][:50]}" for n, _, b in BOUND_CALLS])
+def test_option_bounds_name_the_argument_the_value_and_the_range(name, fn, bad):
+    changes, match = bad
+    exc = TypeError if "must be an int" in match else ValueError
+    with pytest.raises(exc, match=match):
+        _call(fn, **changes)
+
+
+DEFORMABLE_BOUNDS = [
+    (dict(dilation=2**31), r"dilation must be in \[1, 2147483647\], got 2147483648"),
+    (dict(iterations=2**31), r"iterations must be in \[0, 2147483647\], got 2147483648"),
+    (
+        dict(dilation=2**31 - 4),
+        r"dilation must be in \[1, 2147483643\] for kernel_size=3 and a 4x4 image .* got 2147483644",
+    ),
+    (
+        dict(kernel_size=5, dilation=2**30, affinity=torch.zeros(1, 25, 4, 4), offset=torch.zeros(1, 50, 4, 4)),
+        r"dilation must be in \[1, 1073741821\] for kernel_size=5 and a 4x4 image .* got 1073741824",
+    ),
+]
+
+
+@pytest.mark.parametrize("fn", ["public", "reference"])
+@pytest.mark.parametrize("bad", DEFORMABLE_BOUNDS, ids=[b[1][:50] for b in DEFORMABLE_BOUNDS])
+def test_deformable_option_bounds(fn, bad):
+    from sspn_ops import deformable_propagate
+
+    args = dict(x=torch.zeros(1, 1, 4, 4), affinity=torch.zeros(1, 9, 4, 4), offset=torch.zeros(1, 18, 4, 4))
+    args.update(bad[0])
+    op = deformable_propagate if fn == "public" else reference.deformable_propagate
+    with pytest.raises(ValueError, match=bad[1]):
+        op(args.pop("x"), args.pop("affinity"), args.pop("offset"), **args)
+
+
+@pytest.mark.parametrize("backend", fast_backends("cpu"))
+def test_registered_ops_check_the_bounds_too(backend):
+    """The custom ops can be called directly, bypassing the public function: they run the same check."""
+    if backend == "warp":
+        from sspn_ops.backends.warp import deformable as _  # noqa: F401  (registers the op)
+    x, a = torch.zeros(1, 1, 6, 5), torch.zeros(1, 8, 6, 5)
+    op = getattr(torch.ops.sspn_ops, f"dilated_propagate_{backend}").default
+    with pytest.raises(ValueError, match=r"dilation must be in \[1, 2147483641\] for kernel_size=3 and a 6x5 image"):
+        op(x, a, None, None, None, 3, 2**31 - 6, 1, "current", "zeros", "after", False)
+    with pytest.raises(ValueError, match=r"iterations must be in \[0, 2147483647\], got 4294967296"):
+        op(x, a, None, None, None, 3, 1, 2**32, "current", "zeros", "after", False)
+    op = getattr(torch.ops.sspn_ops, f"deformable_propagate_{backend}").default
+    with pytest.raises(ValueError, match=r"dilation must be in \[1, 2147483647\], got 2147483648"):
+        op(x, torch.zeros(1, 9, 6, 5), torch.zeros(1, 18, 6, 5), None, None, 3, 2**31, 1, "before", False)
+
+
+@pytest.mark.parametrize("backend", ["reference"] + fast_backends("cpu"))
+@pytest.mark.parametrize("padding", ["zeros", "replicate"])
+@pytest.mark.parametrize("k", [3, 5, 15])
+def test_the_largest_allowed_dilation_computes_the_right_result(backend, padding, k):
+    """At contract.max_dilation every neighbour but the centre lies beyond the image, as it does
+    at dilation max(H, W): outside (zeros) or clamped to the border (replicate). A wrapped-around
+    int32 index would land inside the image instead."""
+    from sspn_ops.spec.contract import max_dilation
+
+    case = Case(kernel_size=k, height=6, width=5, channels=2, iterations=2, padding=padding)
+    inputs = make_inputs(case, dtype=torch.float64, requires_grad=True)
+    largest = max_dilation(k, 6, 5)
+    assert largest > 2**31 // (k // 2 + 1)  # the bound costs nothing in practice
+    got = call(dilated_propagate, inputs, dataclasses.replace(case, dilation=largest), backend=backend)
+    want = call(reference.dilated_propagate, inputs, dataclasses.replace(case, dilation=6))
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    g = torch.randn_like(got)
+    for a, b in zip(torch.autograd.grad(got, tensors(inputs), g), torch.autograd.grad(want, tensors(inputs), g)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("backend", ["reference"] + fast_backends("cpu"))
+def test_the_largest_allowed_dilation_deformable(backend):
+    from sspn_ops import deformable_propagate
+    from sspn_ops.spec.contract import max_dilation
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 2, 5, 6, generator=g, dtype=torch.float64)
+    aff = torch.rand(1, 25, 5, 6, generator=g, dtype=torch.float64) / 25
+    off = torch.randn(1, 50, 5, 6, generator=g, dtype=torch.float64)
+    d = max_dilation(5, 5, 6)
+    got = deformable_propagate(x, aff, off, kernel_size=5, dilation=d, iterations=2, backend=backend)
+    # Only the centre sample can land inside: the others read 0.
+    centre = aff[:, 12:13] * reference.bilinear_zero(x, *_positions(off[:, 24], off[:, 25]))
+    want = aff[:, 12:13] * reference.bilinear_zero(centre, *_positions(off[:, 24], off[:, 25]))
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+
+
+def _positions(dy, dx):
+    B, H, W = dy.shape
+    rows = torch.arange(H, dtype=dy.dtype).view(1, H, 1)
+    cols = torch.arange(W, dtype=dy.dtype).view(1, 1, W)
+    return rows + dy, cols + dx
+
+
+@pytest.mark.parametrize("backend", ["reference"] + fast_backends("cpu"))
+def test_numpy_integers_are_accepted_where_ints_are(backend):
+    from sspn_ops import deformable_propagate
+
+    case = Case(height=6, width=5, iterations=2, dilation=2)
+    inputs = make_inputs(case, dtype=torch.float64)
+    want = call(dilated_propagate, inputs, case, backend=backend)
+    numpy_opts = dict(kernel_size=np.int64(3), dilation=np.int32(2), iterations=np.uint8(2))
+    x, a = inputs["x"], inputs["affinity"]
+    rest = dict(confidence=inputs["confidence"], sparse=inputs["sparse"], sparse_weight=inputs["sparse_weight"])
+    assert torch.equal(dilated_propagate(x, a, **rest, **numpy_opts, backend=backend), want)
+    aff, off = torch.rand(2, 9, 6, 5, dtype=torch.float64) / 9, torch.randn(2, 18, 6, 5, dtype=torch.float64)
+    want = deformable_propagate(x, aff, off, kernel_size=3, dilation=2, iterations=2, backend=backend)
+    assert torch.equal(deformable_propagate(x, aff, off, backend=backend, **numpy_opts), want)
+
+
+def test_numpy_integers_in_the_modules_and_the_schedule():
+    from sspn_ops.nn import CoarseToFinePropagation, DilatedPropagation
+
+    case = Case(height=8, width=8, iterations=2)
+    inputs = make_inputs(case, dtype=torch.float64)
+    m = DilatedPropagation(np.int64(3), np.int64(2), np.int64(2))
+    assert "kernel_size=3, dilation=2, iterations=2," in repr(m)
+    want = dilated_propagate(inputs["x"], inputs["affinity"], dilation=2, iterations=2)
+    assert torch.equal(m(inputs["x"], inputs["affinity"]), want)
+    small = torch.nn.functional.avg_pool2d(inputs["affinity"], 2)
+    sched = CoarseToFinePropagation(np.int64(2), [np.int64(2), np.int32(3)])
+    want = CoarseToFinePropagation(2, [2, 3])(inputs["x"][..., ::2, ::2], [small, inputs["affinity"]])
+    assert torch.equal(sched(inputs["x"][..., ::2, ::2], [small, inputs["affinity"]]), want)

@@ -87,6 +87,35 @@ def test_soft_sparse_confidence_blends(small_scene):
     assert not np.allclose(out[mask > 0], sparse[mask > 0], rtol=1e-3)
 
 
+@pytest.mark.parametrize(
+    "value,same_as",
+    [(np.float32(0.5), 0.5), (np.float64(0.25), 0.25), (np.int64(1), 1.0), (1, 1.0), (np.float16(0.5), 0.5)],
+    ids=["np.float32", "np.float64", "np.int64", "int", "np.float16"],
+)
+def test_sparse_confidence_takes_any_real_number(small_scene, value, same_as):
+    rgb, _, sparse, mask = small_scene
+    kw = dict(levels=2, iterations=3)
+    np.testing.assert_array_equal(
+        complete_depth(rgb, sparse, mask, sparse_confidence=value, **kw),
+        complete_depth(rgb, sparse, mask, sparse_confidence=same_as, **kw),
+    )
+
+
+@pytest.mark.parametrize(
+    "value,exc,message",
+    [
+        (True, TypeError, r"sparse_confidence must be a number in \(0, 1\] or an \(H,W\) map, got True"),
+        (np.float32(1.5), ValueError, r"sparse_confidence must be in \(0, 1\], got np.float32\(1.5\)"),
+        (float("nan"), ValueError, r"sparse_confidence must be in \(0, 1\], got nan"),
+        (np.int64(0), ValueError, r"sparse_confidence must be in \(0, 1\], got np.int64\(0\)"),
+    ],
+)
+def test_sparse_confidence_bad_numbers(small_scene, value, exc, message):
+    rgb, _, sparse, mask = small_scene
+    with pytest.raises(exc, match=message):
+        complete_depth(rgb, sparse, mask, sparse_confidence=value)
+
+
 def test_level_sizes_and_affinity():
     assert level_sizes(75, 101, 3) == [(19, 26), (38, 51), (75, 101)]
     lab = rgb_to_lab(np.full((4, 5, 3), 200, np.uint8))

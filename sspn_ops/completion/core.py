@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..ops.schedule import coarse_to_fine_propagate, pool_sparse
+from ..spec.contract import is_real
 
 ArrayLike = Union[np.ndarray, Tensor]
 IntOrList = Union[int, Sequence[int]]
@@ -185,7 +186,9 @@ def complete_depth_detailed(
         if device is not None
         else (sparse.device if isinstance(sparse, Tensor) else torch.device("cpu"))
     )
-    if isinstance(sparse_confidence, (int, float)):
+    if isinstance(sparse_confidence, bool):
+        raise TypeError(f"sparse_confidence must be a number in (0, 1] or an (H,W) map, got {sparse_confidence!r}")
+    if is_real(sparse_confidence):  # any real number: float, np.float32, np.int64, ...
         if not 0 < sparse_confidence <= 1:
             raise ValueError(f"sparse_confidence must be in (0, 1], got {sparse_confidence!r}")
         conf = m * float(sparse_confidence)

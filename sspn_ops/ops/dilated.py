@@ -33,7 +33,9 @@ def dilated_propagate(
             ``affinity[:, n, i]`` from neighbour n; the centre weight is 1 - sum), or
             (B,k*k,H,W) with the centre weight given at channel k*k//2. Neighbours are the
             window positions at offsets ((u-k//2)·d, (v-k//2)·d), row-major.
-        kernel_size: k, odd. dilation: d >= 1. iterations: steps, >= 0.
+        kernel_size: k, odd, at most 15. dilation: d >= 1, with d·(k//2) + max(H, W) < 2^31
+            (the kernels index in 32-bit ints). iterations: steps, 0 to 2^31 - 1. Python or
+            NumPy integers (any numbers.Integral but bool).
         confidence: (B,1,H,W) or None; multiplies each neighbour's weight by the
             confidence at that neighbour.
         sparse, sparse_weight: (B,C,H,W) and (B,1,H,W), or both None; each step blends
@@ -51,5 +53,5 @@ def dilated_propagate(
     """
     tensors = (x, affinity, confidence, sparse, sparse_weight)
     options = (kernel_size, dilation, iterations, center, padding, inject)
-    check_dilated_call(tensors, options)
+    options = check_dilated_call(tensors, options)
     return select_backend(backend, x.device).dilated(tensors, options)

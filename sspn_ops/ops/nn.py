@@ -41,7 +41,8 @@ class DilatedPropagation(nn.Module):
             padding=padding,
             inject=inject,
         )
-        self.kernel_size, self.dilation, self.iterations = kernel_size, dilation, iterations
+        # Python ints (NumPy integers are accepted): the op's fast argument check takes exactly those.
+        self.kernel_size, self.dilation, self.iterations = int(kernel_size), int(dilation), int(iterations)
         self.center, self.padding, self.inject = center, padding, inject
         self.normalize, self.backend = normalize, backend
 

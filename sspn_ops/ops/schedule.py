@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..spec.contract import check_int
+from ..spec.contract import check_int, is_int
 from .dilated import dilated_propagate
 
 TensorOrList = Union[Tensor, Sequence[Tensor], None]
@@ -113,7 +113,7 @@ def coarse_to_fine_propagate(
         raise TypeError("affinities must be a non-empty list of (B,K,h,w) tensors, one per scale")
     n = len(affinities)
     sizes = [tuple(a.shape[-2:]) for a in affinities]
-    its = [iterations] * n if isinstance(iterations, int) else list(iterations)
+    its = [iterations] * n if is_int(iterations) else list(iterations)
     dil = default_dilations(n) if dilations is None else list(dilations)
     if len(its) != n:
         raise ValueError(f"iterations has {len(its)} entries, expected {n} (one per scale)")

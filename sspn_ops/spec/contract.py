@@ -6,6 +6,7 @@ has to read a kernel to learn what went wrong.
 
 from __future__ import annotations
 
+import numbers
 from typing import Optional
 
 import torch
@@ -15,13 +16,34 @@ CENTERS = ("current", "initial")
 PADDINGS = ("zeros", "replicate")
 INJECTS = ("after", "before")
 
+# The C++ kernels take the options as C ints (python/bindings.cpp) and the Warp kernels compute
+# every index in 32-bit ints: an option or an index past this reaches pybind11 as an
+# "incompatible function arguments" error or wraps around in a kernel.
+INT32_MAX = 2**31 - 1
+MAX_ITERATIONS = INT32_MAX
 
-def check_int(name: str, value: object, minimum: int) -> None:
-    """Raises TypeError unless ``value`` is an int (not a bool), ValueError if below minimum."""
-    if isinstance(value, bool) or not isinstance(value, int):
+
+def is_int(value: object) -> bool:
+    """Whether ``value`` is an integer: a Python int or any numbers.Integral (NumPy's np.int64,
+    ...), but not a bool (NumPy's np.bool_ is no numbers.Integral either)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_real(value: object) -> bool:
+    """Whether ``value`` is a real number: int, float, NumPy's np.float32, ... (numbers.Real),
+    but not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def check_int(name: str, value: object, minimum: int, maximum: Optional[int] = None) -> None:
+    """Raises TypeError unless ``value`` is an integer (:func:`is_int`: int, np.int64, ...; not
+    a bool), ValueError outside [minimum, maximum]."""
+    if not is_int(value):
         raise TypeError(f"{name} must be an int, got {value!r} of type {type(value).__name__}")
-    if value < minimum:
+    if value < minimum:  # type: ignore[operator]
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:  # type: ignore[operator]
+        raise ValueError(f"{name} must be in [{minimum}, {maximum}], got {value}")
 
 
 def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
@@ -45,11 +67,39 @@ def check_options(
 ) -> None:
     """Validates the non-tensor options of the op (shared by the op and the nn modules)."""
     check_kernel_size(kernel_size)
-    check_int("dilation", dilation, 1)
-    check_int("iterations", iterations, 0)
+    check_int("dilation", dilation, 1, INT32_MAX)
+    check_int("iterations", iterations, 0, MAX_ITERATIONS)
     check_choice("center", center, CENTERS)
     check_choice("padding", padding, PADDINGS)
     check_choice("inject", inject, INJECTS)
+
+
+def max_dilation(kernel_size: int, height: int, width: int) -> int:
+    """The largest dilation whose neighbour coordinates every backend can index.
+
+    The kernels compute a neighbour's row and column as r + (u - k//2)·d and c + (v - k//2)·d
+    (and a source's as r - offset in the backwards) in 32-bit ints: the Warp kernels (int is
+    int32 there, dilated_kernels.py and deformable_kernels.py) and the C++ window offsets
+    (csrc/propagate/geometry.h ``dy``/``dx``, csrc/deformable/deformable.cpp). With r < H and
+    c < W that stays in range exactly when d·(k//2) + max(H, W) <= 2^31 - 1. Past it a
+    coordinate wraps around and, with replicate padding, clamps to the wrong border.
+    """
+    reach = kernel_size // 2
+    if reach == 0:
+        return INT32_MAX
+    return min(INT32_MAX, (INT32_MAX - max(height, width)) // reach)
+
+
+def check_dilation_reach(kernel_size: int, dilation: int, height: int, width: int) -> None:
+    """Raises ValueError when the dilated window reaches beyond 32-bit index arithmetic
+    (:func:`max_dilation`); kernel_size and dilation already checked as ints."""
+    limit = max_dilation(kernel_size, height, width)
+    if dilation > limit:
+        raise ValueError(
+            f"dilation must be in [1, {limit}] for kernel_size={kernel_size} and a {height}x{width} image "
+            f"(the kernels index neighbours in 32-bit ints: dilation*(kernel_size//2) + max(H, W) must be "
+            f"<= 2^31-1), got {dilation}"
+        )
 
 
 def check_like(name: str, t: object, ref: Tensor, shape: tuple[int, ...]) -> None:
@@ -121,6 +171,7 @@ def check_propagate_args(
             f"(centre given) for kernel_size={kernel_size}"
         )
     check_like("affinity", affinity, x, (B, K, H, W))
+    check_dilation_reach(kernel_size, dilation, H, W)
     if confidence is not None:
         check_like("confidence", confidence, x, (B, 1, H, W))
     _check_sparse_pair(x, sparse, sparse_weight)
@@ -145,10 +196,21 @@ def _options_ok(kernel_size, dilation, iterations) -> bool:
         type(kernel_size) is int
         and kernel_size in _ODD_KERNELS
         and type(dilation) is int
-        and dilation >= 1
+        and 1 <= dilation <= INT32_MAX
         and type(iterations) is int
-        and iterations >= 0
+        and 0 <= iterations <= MAX_ITERATIONS
     )
+
+
+def _reach_ok(kernel_size: int, dilation: int, H: int, W: int) -> bool:
+    """max_dilation's bound as one expression (the fast path's share of it)."""
+    return (kernel_size >> 1) * dilation + (H if H > W else W) <= INT32_MAX
+
+
+def _plain_options(options: tuple) -> tuple:
+    """The checked options with NumPy integers and string subclasses as Python ints and strs:
+    the registered custom ops' schemas and the C++ bindings take exactly those."""
+    return tuple(int(v) if is_int(v) else str(v) if isinstance(v, str) else v for v in options)
 
 
 def _dilated_ok(
@@ -174,19 +236,21 @@ def _dilated_ok(
     kk = kernel_size * kernel_size
     return (
         (K == kk - 1 or K == kk)
+        and _reach_ok(kernel_size, dilation, H, W)
         and _like(affinity, dtype, device, (B, K, H, W))
         and (confidence is None or _like(confidence, dtype, device, (B, 1, H, W)))
         and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W)
     )
 
 
-def check_dilated_call(tensors: tuple, options: tuple) -> None:
+def check_dilated_call(tensors: tuple, options: tuple) -> tuple:
     """The one check of a dilated_propagate call (the public function and the registered ops),
     in the registered op's argument order: (x, affinity, confidence, sparse, sparse_weight),
     (kernel_size, dilation, iterations, center, padding, inject). Also refuses dtypes that no
-    fused backend computes in."""
+    fused backend computes in. Returns the options as Python ints and strs (NumPy integers are
+    accepted where ints are), the same tuple when they already are."""
     if _dilated_ok(*tensors, *options):
-        return
+        return options
     x, affinity, confidence, sparse, sparse_weight = tensors
     kernel_size, dilation, iterations, center, padding, inject = options
     check_propagate_args(
@@ -203,10 +267,12 @@ def check_dilated_call(tensors: tuple, options: tuple) -> None:
         inject=inject,
     )
     check_dtype_supported(x)
+    return _plain_options(options)
 
 
-def check_deformable_call(tensors: tuple, options: tuple) -> None:
-    """check_deformable_args and check_dtype_supported in the registered op's argument order."""
+def check_deformable_call(tensors: tuple, options: tuple) -> tuple:
+    """check_deformable_args and check_dtype_supported in the registered op's argument order;
+    returns the options as check_dilated_call does."""
     x, affinity, offset, sparse, sparse_weight = tensors
     kernel_size, dilation, iterations, inject = options
     if (
@@ -220,11 +286,12 @@ def check_deformable_call(tensors: tuple, options: tuple) -> None:
         kk = kernel_size * kernel_size
         dtype, device = x.dtype, x.device
         if (
-            _like(affinity, dtype, device, (B, kk, H, W))
+            _reach_ok(kernel_size, dilation, H, W)
+            and _like(affinity, dtype, device, (B, kk, H, W))
             and _like(offset, dtype, device, (B, 2 * kk, H, W))
             and _sparse_ok(sparse, sparse_weight, dtype, device, B, C, H, W)
         ):
-            return
+            return options
     check_deformable_args(
         x,
         affinity,
@@ -237,6 +304,7 @@ def check_deformable_call(tensors: tuple, options: tuple) -> None:
         inject=inject,
     )
     check_dtype_supported(x)
+    return _plain_options(options)
 
 
 def check_dtype_supported(x: Tensor) -> None:
@@ -259,10 +327,11 @@ def check_deformable_args(
     """Validates a ``deformable_propagate`` call with the same messages as dilated_propagate's."""
     _check_x(x)
     check_kernel_size(kernel_size)
-    check_int("dilation", dilation, 1)
-    check_int("iterations", iterations, 0)
+    check_int("dilation", dilation, 1, INT32_MAX)
+    check_int("iterations", iterations, 0, MAX_ITERATIONS)
     check_choice("inject", inject, INJECTS)
     B, C, H, W = x.shape
+    check_dilation_reach(kernel_size, dilation, H, W)
     kk = kernel_size * kernel_size
     for name, t, channels, doc in (
         ("affinity", affinity, kk, "(B,k*k,H,W)"),

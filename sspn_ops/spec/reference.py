@@ -1,8 +1,8 @@
 """The pure-PyTorch reference of ``dilated_propagate``: the ground truth of every backend.
 
 Plain differentiable PyTorch on any device and float dtype, written for clarity rather than
-speed: neighbours come from ``F.unfold`` (zero padding) or a replicate pad followed by unfold,
-exactly the way peer SPN codebases gather them.
+speed: neighbours come from ``F.unfold`` (zero padding, exactly the way peer SPN codebases
+gather them) or from the clamped coordinates (replicate padding).
 """
 
 from __future__ import annotations
@@ -26,13 +26,22 @@ def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tens
     k, pad = kernel_size, dilation * (kernel_size // 2)
     if t.numel() == 0:  # unfold rejects empty channel or spatial dimensions
         return t.new_zeros(B, C, k * k - 1, H, W)
-    if padding == "zeros":
-        cols = F.unfold(t, k, dilation=dilation, padding=pad)
-    else:
-        cols = F.unfold(F.pad(t, (pad, pad, pad, pad), mode="replicate"), k, dilation=dilation)
-    cols = cols.view(B, C, k * k, H, W)
     c = k * k // 2
-    return torch.cat([cols[:, :, :c], cols[:, :, c + 1 :]], dim=2)
+    if padding == "zeros":
+        cols = F.unfold(t, k, dilation=dilation, padding=pad).view(B, C, k * k, H, W)
+        return torch.cat([cols[:, :, :c], cols[:, :, c + 1 :]], dim=2)
+    # Replicate: the clamped coordinates themselves, x_t(clamp(i + off_n)), rather than a
+    # replicate pad by d·(k//2) and unfold, whose padded copy grows with the dilation (at the
+    # largest dilation the contract allows it would not fit in memory).
+    rows = torch.arange(H, device=t.device)
+    cols = torch.arange(W, device=t.device)
+    out = []
+    for p in range(k * k):
+        if p == c:
+            continue
+        dy, dx = (p // k - k // 2) * dilation, (p % k - k // 2) * dilation
+        out.append(t.index_select(2, (rows + dy).clamp(0, H - 1)).index_select(3, (cols + dx).clamp(0, W - 1)))
+    return torch.stack(out, dim=2)
 
 
 def dilated_propagate(
@@ -122,8 +131,18 @@ def propagate_unchecked(
 
 def bilinear_zero(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
     """Samples x (B,C,H,W) at fractional positions py, px (B,H,W), DCN's rule: each of the four
-    corners outside the image contributes 0 (so a point at or beyond -1 or H/W reads 0)."""
+    corners outside the image contributes 0 (so a point at or beyond -1 or H/W reads 0).
+
+    A position that is NaN or ±Inf in either coordinate samples NaN (docs/design.md, "The op"):
+    such a sample reads no pixel, so it passes no gradient to x or to the position; the NaN
+    itself carries none. Positions must be floating point."""
     B, C, H, W = x.shape
+    bad = ~(torch.isfinite(py) & torch.isfinite(px))
+    # Every index that reaches the gather comes from a finite, in-range position: .long() of a
+    # NaN is undefined (in practice the most negative int64, an out-of-bounds index).
+    # (-2, -2) has its four corners outside, so it reads nothing.
+    py = torch.where(bad, -2.0, py)
+    px = torch.where(bad, -2.0, px)
     y0, x0 = torch.floor(py), torch.floor(px)
     ly, lx = py - y0, px - x0
     flat = x.reshape(B, C, H * W)
@@ -133,9 +152,11 @@ def bilinear_zero(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
             yy, xx = y0 + dy, x0 + dx
             valid = (yy >= 0) & (yy <= H - 1) & (xx >= 0) & (xx <= W - 1)
             idx = (yy.clamp(0, H - 1) * W + xx.clamp(0, W - 1)).long().reshape(B, 1, H * W).expand(B, C, H * W)
-            v = flat.gather(2, idx).view(B, C, H, W)
-            out = out + v * (wy * wx * valid.to(x.dtype)).unsqueeze(1)
-    return out
+            # where, not a product with the mask: a corner outside reads nothing, even where the
+            # clamped index holds a NaN or an Inf (in the backward too: 0 * NaN is NaN).
+            v = torch.where(valid.unsqueeze(1), flat.gather(2, idx).view(B, C, H, W), 0.0)
+            out = out + v * (wy * wx).unsqueeze(1)
+    return torch.where(bad.unsqueeze(1), float("nan"), out)
 
 
 def deformable_propagate(
