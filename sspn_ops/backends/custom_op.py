@@ -265,8 +265,20 @@ def register(
     return ops
 
 
+def empty_c(t: Tensor) -> Tensor:
+    """An uninitialised tensor of t's shape, dtype and device, in C order. The kernels write
+    flat C-ordered buffers; ``torch.empty_like(t)`` would keep t's strides (channels_last, a
+    transposed view), so every output and gradient a backend allocates comes from here."""
+    return torch.empty_like(t, memory_format=torch.contiguous_format)
+
+
+def zeros_c(t: Tensor) -> Tensor:
+    """:func:`empty_c`, zero-filled."""
+    return torch.zeros_like(t, memory_format=torch.contiguous_format)
+
+
 def empty_like_or_none(t: Optional[Tensor]) -> Optional[Tensor]:
-    return None if t is None else torch.empty_like(t, memory_format=torch.contiguous_format)
+    return None if t is None else empty_c(t)
 
 
 def or_empty(t: Optional[Tensor], like: Tensor) -> Tensor:

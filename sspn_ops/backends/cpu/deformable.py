@@ -6,13 +6,13 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_deformable_call
-from ..custom_op import DEFORMABLE, address, empty_like_or_none, or_empty, register
+from ..custom_op import DEFORMABLE, address, empty_c, empty_like_or_none, or_empty, register
 from .extension import native, require_extension
 
 
 def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, iterations, inject, save_states):
     require_extension()
-    out = torch.empty_like(x)
+    out = empty_c(x)
     states = x.new_empty((2, iterations, *x.shape)) if save_states else None
     B, C, H, W = x.shape
     native.deformable_forward_ptr(
@@ -47,7 +47,7 @@ def _backward(
     sparse_grads,
 ):
     require_extension()
-    gx, ga, go = torch.empty_like(x), torch.empty_like(affinity), torch.empty_like(offset)
+    gx, ga, go = empty_c(x), empty_c(affinity), empty_c(offset)
     gs, gsw = empty_like_or_none(sparse), empty_like_or_none(sparse_weight)
     B, C, H, W = x.shape
     native.deformable_backward_ptr(

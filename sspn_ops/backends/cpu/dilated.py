@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, address, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, address, empty_c, empty_like_or_none, or_empty, register
 from .extension import native, require_extension, workspace_states
 
 
@@ -29,7 +29,7 @@ def _forward(
     save_states,
 ):
     require_extension()
-    out = torch.empty_like(x)
+    out = empty_c(x)
     states = workspace_states((iterations, *x.shape), x) if save_states else None
     B, C, H, W = x.shape
     native.forward_ptr(
@@ -75,7 +75,7 @@ def _backward(
 ):
     # sparse_grads is not used: the C++ kernels compute every gradient (custom_op.py drops them).
     require_extension()
-    gx, ga = torch.empty_like(x), torch.empty_like(affinity)
+    gx, ga = empty_c(x), empty_c(affinity)
     gq, gs, gsw = (empty_like_or_none(t) for t in (confidence, sparse, sparse_weight))
     B, C, H, W = x.shape
     native.backward_ptr(

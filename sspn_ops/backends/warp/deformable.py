@@ -1,5 +1,5 @@
-"""The ``warp`` backend of ``deformable_propagate``: deformable_warp_kernels.py, launched through
-warp_launch.py and registered by custom_op.register.
+"""The ``warp`` backend of ``deformable_propagate``: deformable_kernels.py, launched through
+launcher.py and registered by custom_op.register.
 
 Launched on torch's current stream, buffers allocated by torch, no host synchronisation, on
 CUDA and on Warp's CPU device (serial; for tests). The blends between forward steps are
@@ -9,7 +9,7 @@ affinity and offset gradients; under
 ``torch.use_deterministic_algorithms(True)`` it is instead a gather over a per-call CSR list of
 the samples that read each pixel, sorted by sample, with each entry's weight computed once per
 call. Either way the blends' gradients are fused into the step kernels (see
-deformable_warp_kernels.py).
+deformable_kernels.py).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ...spec.contract import check_deformable_call
-from ..custom_op import DEFORMABLE, or_empty, register
+from ..custom_op import DEFORMABLE, empty_c, or_empty, register, zeros_c
 from .launcher import IMPORT_ERROR, Context, FirstCall, check_int32, context, stream
 
 KERNELS = "deformable_kernels"
@@ -47,7 +47,7 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
     st = stream(x)
     mode = _mode(sparse, inject)
     n = x.numel()
-    out = torch.empty_like(x)
+    out = empty_c(x)
     # S_0: the blend of x (before) or x itself. Each step then writes the next step's input
     # (blended unless there is no sparse input) and, when states are saved, its own output y_t;
     # the last step writes `out` (blended with "after").
@@ -133,9 +133,9 @@ def _backward(
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
-    ga, go = torch.zeros_like(affinity), torch.zeros_like(offset)
-    gs = None if sparse is None else torch.zeros_like(sparse)
-    gsw = None if sparse_weight is None else torch.zeros_like(sparse_weight)
+    ga, go = zeros_c(affinity), zeros_c(offset)
+    gs = None if sparse is None else zeros_c(sparse)
+    gsw = None if sparse_weight is None else zeros_c(sparse_weight)
     check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")
     ctx = context(x, KERNELS, (kernel_size,))
     first = FirstCall(ctx)
@@ -155,7 +155,7 @@ def _steps_scatter(ctx, st, a, grad_out, x, offset, mode, B, C, H, W, T, d):
     # which must start at zero (blend_grad with clear re-zeroes it; otherwise a memset).
     planes = x.new_zeros((2, *x.shape))
     zeroed = [True, True]
-    gx = torch.empty_like(x) if mode == "before" else torch.zeros_like(x)
+    gx = empty_c(x) if mode == "before" else zeros_c(x)
     blend = ctx.recorded("blend_grad", P)
     blend.set(sparse=a["sparse"], sw=a["sw"], grad_sparse=a["gs"], grad_sw=a["gsw"], C=C, H=H, W=W)
     grad = ctx.recorded("param_grad", P)
@@ -198,7 +198,7 @@ def _steps_gather(ctx, st, a, grad_out, x, offset, mode, B, C, H, W, T, d):
     # the other); the last step writes grad_x. The blends' gradients are fused into
     # gather_grad (before) or one blend_grad pass (after): no torch ops per step.
     work = x.new_empty((2, *x.shape)) if T > 1 or mode == "after" else None
-    gx = torch.empty_like(x)
+    gx = empty_c(x)
     blend = ctx.recorded("blend_grad", P)
     blend.set(
         y=a["states"], sparse=a["sparse"], sw=a["sw"], grad_sparse=a["gs"], grad_sw=a["gsw"], clear=0, C=C, H=H, W=W

@@ -1,6 +1,6 @@
-"""The ``warp`` backend of ``dilated_propagate``: the kernels of warp_kernels.py.
+"""The ``warp`` backend of ``dilated_propagate``: the kernels of dilated_kernels.py.
 
-Launched on torch's current CUDA stream (warp_launch.py: cached recorded launches, parameters
+Launched on torch's current CUDA stream (launcher.py: cached recorded launches, parameters
 set by name in place), every buffer allocated by torch, no host synchronisation inside the op,
 so it is safe inside a CUDA graph capture. Runs on CUDA and on Warp's CPU device (serial: for
 testing and machines without a compiler, not for speed).
@@ -13,11 +13,10 @@ kernel configuration) took, kernel build or cache load included.
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, address, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, address, empty_c, empty_like_or_none, or_empty, register
 from .launcher import IMPORT_ERROR, FirstCall, check_int32, context, first_call_seconds, run_chain
 
 KERNELS = "dilated_kernels"
@@ -54,7 +53,7 @@ def _forward(
     B, C, H, W = x.shape
     T = iterations
     check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)  # before allocating
-    out = torch.empty_like(x)
+    out = empty_c(x)
     states = x.new_empty((T, *x.shape)) if save_states else None
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall(ctx)
@@ -66,12 +65,12 @@ def _forward(
     if save_states:
         S = states
     elif before:
-        S = torch.empty_like(x)
+        S = empty_c(x)
     else:
         S = x
     if save_states and not before:
         states[0].copy_(x)
-    spare = torch.empty_like(x) if not save_states and T > 1 else None
+    spare = empty_c(x) if not save_states and T > 1 else None
     threads = -(-dims // ctx.module.FORWARD_PIXELS)
     K = affinity.shape[1]
 
@@ -139,7 +138,7 @@ def _backward(
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
-    gx, ga = torch.empty_like(x), torch.empty_like(affinity)
+    gx, ga = empty_c(x), empty_c(affinity)
     gq = empty_like_or_none(confidence)
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
