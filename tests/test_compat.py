@@ -158,5 +158,125 @@ def test_penet_bad_arguments():
         penet.CSPNAccelerate(5, padding=1)
     with pytest.raises(ValueError, match="stride must be 1"):
         penet.CSPNAccelerate(3, stride=2)
-    with pytest.raises(ValueError, match=r"guidance must be \(B,8,H,W\), got shape \(1, 9, 4, 4\)"):
+    with pytest.raises(
+        ValueError, match=r"guidance has shape \(1, 9, 4, 4\), expected \(\*, 8, \*, \*\), i.e. \(B,8,H,W\)"
+    ):
         cspn.scatter_to_gather(torch.zeros(1, 9, 4, 4))
+
+
+def _z(*shape):
+    return torch.zeros(*shape, dtype=torch.float64)
+
+
+# Every adapter's inputs against the shapes its upstream code takes: (call, exception, message).
+# B=2, H=5, W=6 throughout; k=3 unless named.
+CSPN_STEP = penet.CSPNAccelerate(3)
+GENERATE = penet.CSPNGenerateAccelerate(4, 3)
+SHAPE_ERRORS = [
+    (
+        lambda: CSPN_STEP(_z(2, 9, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 5, 1)),  # used to broadcast
+        r"input0 has shape \(2, 1, 5, 1\), expected \(2, 1, 5, 6\), i.e. \(B,1,H,W\), input's shape \(PENet's "
+        r"CSPNAccelerate.forward\(kernel, input, input0\)\)",
+    ),
+    (
+        lambda: CSPN_STEP(_z(2, 9, 5, 6), _z(2, 1, 5, 6), _z(1, 1, 5, 6)),
+        r"input0 has shape \(1, 1, 5, 6\), expected \(2, 1, 5, 6\)",
+    ),
+    (
+        lambda: CSPN_STEP(_z(2, 9, 5, 6), _z(2, 3, 5, 6), _z(2, 3, 5, 6)),
+        r"input has shape \(2, 3, 5, 6\), expected \(\*, 1, \*, \*\), i.e. \(B,1,H,W\)",
+    ),
+    (
+        lambda: CSPN_STEP(_z(2, 25, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 5, 6)),
+        r"kernel has shape \(2, 25, 5, 6\), expected \(2, 9, 5, 6\), i.e. \(B,k\*k,H,W\) with k = kernel_size = 3",
+    ),
+    (
+        lambda: CSPN_STEP(_z(2, 9, 5, 6), [[0.0]], _z(2, 1, 5, 6)),
+        r"input must be a torch.Tensor \(B,1,H,W\), got list",
+    ),
+    (
+        lambda: GENERATE(_z(2, 5, 5, 6).float()),
+        r"feature has shape \(2, 5, 5, 6\), expected \(\*, 4, \*, \*\), i.e. \(B,in_channels,H,W\) "
+        r"with in_channels = 4",
+    ),
+    (
+        lambda: penet.penet_propagate(_z(2, 8, 5, 6), _z(2, 1, 5, 6), iterations=2),
+        r"kernel has 8 channels \(shape \(2, 8, 5, 6\)\), expected \(B,k\*k,H,W\): k\*k for an odd kernel size k <= 15 "
+        r"\(9, 25, 49, ...\) \(penet_propagate",
+    ),
+    (
+        lambda: penet.penet_propagate(_z(2, 9, 5, 6), _z(2, 1, 6, 5), iterations=2),
+        r"h0 has shape \(2, 1, 6, 5\), expected \(2, 1, 5, 6\), i.e. \(B,1,H,W\), kernel's batch and size",
+    ),
+    (
+        lambda: penet.penet_propagate(_z(2, 9, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 5, 6), None, iterations=2),
+        r"sparse was given without mask: pass both or neither",
+    ),
+    (
+        lambda: penet.penet_propagate(_z(2, 9, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 5, 6), _z(2, 2, 5, 6), iterations=2),
+        r"mask has shape \(2, 2, 5, 6\), expected \(2, 1, 5, 6\), i.e. \(B,1,H,W\), h0's shape",
+    ),
+    (
+        lambda: penet.kernel_trans(_z(2, 9, 5, 6), penet.encoder(5, dtype=torch.float64)),
+        r"weight has shape \(25, 25, 5, 5\), expected \(9, 9, 3, 3\), i.e. \(k\*k,k\*k,k,k\), encoder\(3\)'s",
+    ),
+    (
+        lambda: penet.kernel_trans(_z(2, 10, 5, 6), penet.encoder(3, dtype=torch.float64)),
+        r"kernel has 10 channels \(shape \(2, 10, 5, 6\)\), expected \(B,k\*k,H,W\)",
+    ),
+    (
+        lambda: cspn.cspn_propagate(_z(2, 8, 5, 6), _z(2, 1, 5, 5)),
+        r"h0 has shape \(2, 1, 5, 5\), expected \(2, 1, 5, 6\), i.e. \(B,1,H,W\), guidance's batch and size "
+        r"\(cspn_propagate",
+    ),
+    (
+        lambda: cspn.cspn_propagate(_z(2, 8, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 5, 6), _z(2, 1, 1, 1)),
+        r"mask has shape \(2, 1, 1, 1\), expected \(2, 1, 5, 6\)",
+    ),
+    (
+        lambda: cspn.cspn_propagate(_z(2, 9, 5, 6), _z(2, 1, 5, 6)),
+        r"guidance has shape \(2, 9, 5, 6\), expected \(\*, 8, \*, \*\), i.e. \(B,8,H,W\), CSPN's scatter form",
+    ),
+    (
+        lambda: bpnet.bpnet_affinity(_z(2, 9, 5, 6)),
+        r"raw has 9 channels \(shape \(2, 9, 5, 6\)\), expected \(B,k\*k-1,H,W\): k\*k-1 for an odd kernel size "
+        r"k <= 15 \(8, 24, 48, ...\) \(bpnet_affinity\(raw\)\)",
+    ),
+    (
+        lambda: bpnet.bpnet_propagate(_z(2, 1, 5, 6), _z(2, 7, 5, 6), iterations=1),
+        r"raw has 7 channels \(shape \(2, 7, 5, 6\)\), expected \(B,k\*k-1,H,W\)",
+    ),
+    (
+        lambda: bpnet.bpnet_propagate(_z(2, 1, 5, 6), _z(1, 8, 5, 6), iterations=1),
+        r"raw has shape \(1, 8, 5, 6\), expected \(2, 8, 5, 6\), i.e. \(B,k\*k-1,H,W\), x's batch and size",
+    ),
+    (
+        lambda: bpnet.bpnet_propagate(_z(2, 1, 5, 6), _z(2, 8, 5, 6), iterations=1, sparse=_z(2, 1, 5, 6)),
+        r"sparse was given without mask: pass both or neither \(bpnet_propagate",
+    ),
+    (
+        lambda: bpnet.bpnet_propagate(
+            _z(2, 1, 5, 6), _z(2, 8, 5, 6), iterations=1, sparse=_z(2, 1, 5, 6), mask=_z(2, 1, 6, 5)
+        ),
+        r"mask has shape \(2, 1, 6, 5\), expected \(2, 1, 5, 6\), i.e. \(B,1,H,W\)",
+    ),
+    (
+        lambda: bpnet.bpnet_propagate(_z(2, 5, 6), _z(2, 8, 5, 6), iterations=1),
+        r"x has shape \(2, 5, 6\), expected \(\*, \*, \*, \*\), i.e. \(B,C,H,W\)",
+    ),
+]
+
+
+@pytest.mark.parametrize("call,match", SHAPE_ERRORS, ids=[m[:60] for _, m in SHAPE_ERRORS])
+def test_adapters_check_the_shapes_upstream_takes(call, match):
+    exc = TypeError if "must be a torch.Tensor" in match else ValueError
+    with pytest.raises(exc, match=match):
+        call()
+
+
+def test_penet_step_accepts_numpy_integers():
+    import numpy as np
+
+    m = penet.CSPNAccelerate(np.int64(3), dilation=np.int64(2), padding=np.int32(2))
+    k, x = torch.rand(1, 9, 5, 6, dtype=torch.float64), torch.rand(1, 1, 5, 6, dtype=torch.float64)
+    torch.testing.assert_close(m(k, x, x), _penet_step_loop(k, x, x, 3, 2), rtol=0, atol=1e-12)

@@ -1,5 +1,6 @@
 """NLSPNPropagation against a per-sample loop written from NLSPN's published module."""
 
+import numpy as np
 import pytest
 import torch
 from propagate_cases import bilinear_dcn as _bilinear_dcn
@@ -158,3 +159,181 @@ def test_bad_arguments():
         m(torch.zeros(1, 1, 4, 4), torch.zeros(1, 8, 4, 4))
     with pytest.raises(ValueError, match="feat_fix must have feat_init's shape"):
         m(torch.zeros(1, 1, 4, 4), torch.zeros(1, 8, 4, 4), torch.zeros(1, 1, 4, 4), None)
+
+
+def _nlspn_args(**changes):
+    """NLSPN's argparse Namespace as its src/config.py makes it (the fields NLSPN reads, and a
+    few it does not)."""
+    import argparse
+
+    fields = dict(
+        prop_time=2,
+        prop_kernel=3,
+        affinity="TGASS",
+        affinity_gamma=0.5,
+        conf_prop=True,
+        preserve_input=True,
+        legacy=False,
+        max_depth=10.0,
+        model_name="NLSPN",
+    )
+    fields.update(changes)
+    return argparse.Namespace(**{k: v for k, v in fields.items() if v is not _ABSENT})
+
+
+_ABSENT = object()
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        dict(),
+        dict(legacy=True),
+        dict(affinity="ASS", affinity_gamma=_ABSENT),  # gamma is read for TGASS only
+        dict(affinity="TC", preserve_input=False),
+        dict(conf_prop=False, legacy=_ABSENT),  # legacy is read with conf_prop only
+    ],
+    ids=lambda c: "-".join(f"{k}={'absent' if v is _ABSENT else v}" for k, v in c.items()) or "default",
+)
+def test_upstream_constructor_equals_the_keyword_form(changes):
+    """NLSPN(args, ch_g, ch_f, k_g, k_f), upstream's own call, builds the module the keywords do."""
+    from sspn_ops.compat.nlspn import NLSPNPropagation as NLSPN  # the whole port
+
+    args = _nlspn_args(**changes)
+    torch.manual_seed(0)
+    up = NLSPN(args, 4, 1, 3, args.prop_kernel).double()
+    keywords = {
+        k: getattr(args, k, default)
+        for k, default in (
+            ("prop_time", 18),
+            ("affinity", "TGASS"),
+            ("affinity_gamma", 0.5),
+            ("conf_prop", True),
+            ("preserve_input", True),
+            ("legacy", False),
+        )
+    }
+    torch.manual_seed(0)
+    kw = NLSPNPropagation(4, 1, 3, 3, **keywords).double()
+    assert up.args is args and kw.args is None
+    for name in ("prop_time", "affinity", "conf_prop", "preserve_input", "legacy", "ch_g", "ch_f", "k_g", "k_f"):
+        assert getattr(up, name) == getattr(kw, name), name
+    assert up.state_dict().keys() == kw.state_dict().keys()
+    for (n, a), b in zip(up.state_dict().items(), kw.state_dict().values()):
+        assert torch.equal(a, b), n
+    torch.nn.init.normal_(up.conv_offset_aff.weight, std=0.3)
+    kw.load_state_dict(up.state_dict(), strict=True)
+    feat, guidance, conf, fix = _data()
+    y_up, *_ = up(feat, guidance, conf, fix)
+    y_kw, *_ = kw(feat, guidance, conf, fix)
+    assert torch.equal(y_up, y_kw)
+    torch.testing.assert_close(y_up.detach(), _expected(up, feat, guidance, conf, fix)[0], rtol=0, atol=1e-10)
+
+
+def test_upstream_constructor_keywords_override_args_and_sizes_by_keyword():
+    args = _nlspn_args(prop_time=18)
+    m = NLSPNPropagation(args, 8, 1, 3, 3, prop_time=3, backend="reference")
+    assert m.prop_time == 3 and m.backend == "reference" and m.preserve_input
+    m = NLSPNPropagation(args, 8, 1, k_g=5, k_f=3)
+    assert (m.ch_g, m.ch_f, m.k_g, m.k_f) == (8, 1, 5, 3)
+    m = NLSPNPropagation(ch_g=8, k_f=5, prop_time=np.int64(4))
+    assert (m.ch_g, m.ch_f, m.k_g, m.k_f, m.prop_time) == (8, 1, 3, 5, 4) and type(m.prop_time) is int
+
+
+def test_completionformer_takes_the_upstream_form():
+    args = _nlspn_args(prop_time=6, preserve_input=False)
+    m = completionformer(args, 8, 1, 3, 3)
+    assert m.tanh_divisor == 100.0 and m.prop_time == 6 and not m.preserve_input and m.args is args
+    assert completionformer(8).prop_time == 6
+
+
+@pytest.mark.parametrize(
+    "make,exc,match",
+    [
+        (
+            lambda: NLSPNPropagation(_nlspn_args(prop_time=_ABSENT), 8, 1, 3, 3),
+            TypeError,
+            r"args \(Namespace\) has no field 'prop_time', which NLSPN reads .* pass prop_time=\.\.\. as a keyword",
+        ),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(affinity_gamma=_ABSENT), 8, 1, 3, 3),
+            TypeError,
+            r"args \(Namespace\) has no field 'affinity_gamma'",
+        ),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(legacy=_ABSENT), 8, 1, 3, 3),
+            TypeError,
+            r"args \(Namespace\) has no field 'legacy'",
+        ),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(), 8, 1, 3),
+            TypeError,
+            r"NLSPN\(args, ch_g, ch_f, k_g, k_f\) needs all four sizes, as upstream's does; missing k_f",
+        ),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(), 8, 1, 3, 3, 3),
+            TypeError,
+            r"NLSPN\(args, ch_g, ch_f, k_g, k_f\) takes at most 4 sizes after args, got \(8, 1, 3, 3, 3\)",
+        ),
+        (
+            lambda: NLSPNPropagation(8, 1, 3, 3, 3),
+            TypeError,
+            r"NLSPNPropagation\(ch_g, ch_f, k_g, k_f\) takes at most 4 sizes after self, got \(8, 1, 3, 3, 3\)",
+        ),
+        (
+            lambda: NLSPNPropagation(8, ch_g=8),
+            TypeError,
+            r"got two values for ch_g: 8 by position and 8 by keyword",
+        ),
+        (lambda: NLSPNPropagation(), TypeError, r"NLSPNPropagation\(ch_g, ch_f, k_g, k_f\) needs ch_g"),
+        (lambda: NLSPNPropagation(8, 0), ValueError, r"ch_f must be >= 1, got 0"),
+        (lambda: NLSPNPropagation(8, 1, 3, 4), ValueError, r"kernel_size must be odd"),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(affinity="XX"), 8, 1, 3, 3),
+            ValueError,
+            r"affinity must be one of \('AS', 'ASS', 'TC', 'TGASS'\), got 'XX'",
+        ),
+        (
+            lambda: NLSPNPropagation(_nlspn_args(affinity_gamma="0.5"), 8, 1, 3, 3),
+            TypeError,
+            r"affinity_gamma must be a real number, got '0.5'",
+        ),
+    ],
+)
+def test_constructor_errors(make, exc, match):
+    with pytest.raises(exc, match=match):
+        make()
+
+
+@pytest.mark.parametrize(
+    "inputs,match",
+    [
+        (
+            dict(guidance=torch.zeros(1, 4, 4, 5)),
+            r"guidance has shape \(1, 4, 4, 5\), expected \(\*, 8, \*, \*\), i.e. \(B,ch_g,H,W\) with ch_g = 8",
+        ),
+        (
+            dict(feat_init=torch.zeros(1, 2, 4, 5)),
+            r"feat_init has shape \(1, 2, 4, 5\), expected \(1, 1, 4, 5\), i.e. \(B,ch_f,H,W\) with ch_f = 1",
+        ),
+        (dict(feat_init=torch.zeros(1, 1, 5, 4)), r"feat_init has shape \(1, 1, 5, 4\), expected \(1, 1, 4, 5\)"),
+        (
+            dict(confidence=torch.zeros(1, 1, 4, 1)),  # used to broadcast
+            r"confidence has shape \(1, 1, 4, 1\), expected \(1, 1, 4, 5\), i.e. \(B,1,H,W\), guidance's B, H, W "
+            r"\(NLSPN's forward",
+        ),
+        (dict(confidence=torch.zeros(2, 1, 4, 5)), r"confidence has shape \(2, 1, 4, 5\), expected \(1, 1, 4, 5\)"),
+        (dict(feat_fix=torch.zeros(1, 1, 4, 4)), r"feat_fix must have feat_init's shape \(1, 1, 4, 5\)"),
+    ],
+)
+def test_forward_checks_the_shapes_nlspn_takes(inputs, match):
+    m = NLSPNPropagation(8)
+    args = dict(
+        feat_init=torch.zeros(1, 1, 4, 5),
+        guidance=torch.zeros(1, 8, 4, 5),
+        confidence=torch.zeros(1, 1, 4, 5),
+        feat_fix=torch.zeros(1, 1, 4, 5),
+    )
+    args.update(inputs)
+    with pytest.raises(ValueError, match=match):
+        m(**args)

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..ops.dilated import dilated_propagate
+from .shapes import check_shape, check_sparse_pair
 
 
 def scatter_to_gather(guidance: Tensor) -> Tensor:
@@ -24,8 +25,7 @@ def scatter_to_gather(guidance: Tensor) -> Tensor:
     Gather weight n of pixel p (neighbour at off_n) is what the neighbour p + off_n sends
     towards -off_n, its channel 7 - n.
     """
-    if guidance.dim() != 4 or guidance.shape[1] != 8:
-        raise ValueError(f"guidance must be (B,8,H,W), got shape {tuple(guidance.shape)}")
+    check_shape("guidance", guidance, (None, 8, None, None), "(B,8,H,W), CSPN's scatter form")
     H, W = guidance.shape[-2:]
     padded = F.pad(guidance, (1, 1, 1, 1))
     out = []
@@ -51,7 +51,12 @@ def cspn_propagate(
     backend: Optional[str] = None,
 ) -> Tensor:
     """CSPN from scatter-form guidance (B,8,H,W): `iterations` steps from h0 (B,1,H,W), centre
-    (1 - sum) * h0, sparse replaced where ``mask`` is 1 after every step."""
+    (1 - sum) * h0, sparse replaced where ``mask`` is 1 after every step; sparse, mask (B,1,H,W)."""
+    where = " (cspn_propagate(guidance, h0, sparse, mask))"
+    check_shape("guidance", guidance, (None, 8, None, None), "(B,8,H,W), CSPN's scatter form", where)
+    B, _, H, W = guidance.shape
+    check_shape("h0", h0, (B, 1, H, W), "(B,1,H,W), guidance's batch and size", where)
+    check_sparse_pair(sparse, mask, (B, 1, H, W), "(B,1,H,W), h0's shape", where)
     weights = normalize_at_target(scatter_to_gather(guidance))
     return dilated_propagate(
         h0, weights, iterations=iterations, center="initial", sparse=sparse, sparse_weight=mask, backend=backend

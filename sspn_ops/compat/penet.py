@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from ..ops.dilated import dilated_propagate
 from ..spec.contract import check_int, check_kernel_size
+from .shapes import check_shape, check_sparse_pair, kernel_size_from_channels
 
 
 def _check_same_size(kernel_size: int, dilation: int, padding: int, stride: int) -> None:
@@ -52,7 +53,15 @@ class CSPNAccelerate(nn.Module):
         self.backend = backend
 
     def forward(self, kernel: Tensor, input: Tensor, input0: Tensor) -> Tensor:
-        c = self.kernel_size * self.kernel_size // 2
+        # PENet's step unfolds a one-channel input and views input0 as (B,1,H*W): other shapes
+        # fail there or, here, would broadcast.
+        where = " (PENet's CSPNAccelerate.forward(kernel, input, input0))"
+        check_shape("input", input, (None, 1, None, None), "(B,1,H,W)", where)
+        B, _, H, W = input.shape
+        kk = self.kernel_size * self.kernel_size
+        check_shape("kernel", kernel, (B, kk, H, W), f"(B,k*k,H,W) with k = kernel_size = {self.kernel_size}", where)
+        check_shape("input0", input0, (B, 1, H, W), "(B,1,H,W), input's shape", where)
+        c = kk // 2
         # The centre tap reads input0, not input: propagate with the centre weight zeroed, then
         # add kernel_c * input0 (the step is linear in it).
         outer = torch.cat([kernel[:, :c], torch.zeros_like(kernel[:, c : c + 1]), kernel[:, c + 1 :]], dim=1)
@@ -77,7 +86,11 @@ def penet_propagate(
 
     kernel (B,k*k,H,W) gather form; h0, sparse, mask (B,1,H,W).
     """
-    k = int(round(kernel.shape[1] ** 0.5))
+    where = " (penet_propagate(kernel, h0, sparse, mask): PENet's loop)"
+    k = kernel_size_from_channels("kernel", kernel, True, "(B,k*k,H,W)", where)
+    B, _, H, W = kernel.shape
+    check_shape("h0", h0, (B, 1, H, W), "(B,1,H,W), kernel's batch and size", where)
+    check_sparse_pair(sparse, mask, (B, 1, H, W), "(B,1,H,W), h0's shape", where)
     return dilated_propagate(
         h0,
         kernel,
@@ -112,10 +125,18 @@ class CSPNGenerateAccelerate(nn.Module):
     def __init__(self, in_channels: int, kernel_size: int):
         super().__init__()
         check_kernel_size(kernel_size)
-        self.kernel_size = kernel_size
+        check_int("in_channels", in_channels, 1)
+        self.in_channels, self.kernel_size = int(in_channels), int(kernel_size)
         self.generate = convbn(in_channels, kernel_size * kernel_size - 1, kernel_size=3, stride=1, padding=1)
 
     def forward(self, feature: Tensor) -> Tensor:
+        check_shape(
+            "feature",
+            feature,
+            (None, self.in_channels, None, None),
+            f"(B,in_channels,H,W) with in_channels = {self.in_channels}",
+            " (PENet's CSPNGenerateAccelerate.forward(feature))",
+        )
         guide = self.generate(feature)
         guide = guide / guide.abs().sum(1, keepdim=True)
         mid = 1 - guide.sum(1, keepdim=True)
@@ -139,6 +160,10 @@ def encoder(kernel_size: int, device=None, dtype=torch.float32) -> Tensor:
 
 
 def kernel_trans(kernel: Tensor, weight: Tensor) -> Tensor:
-    """PENet's ``kernel_trans``: source-pixel weights (B,k*k,H,W) to gather form, zero outside."""
-    k = int(round(kernel.shape[1] ** 0.5))
+    """PENet's ``kernel_trans``: source-pixel weights (B,k*k,H,W) to gather form, zero outside.
+
+    weight: the one-hot (k*k, k*k, k, k) of :func:`encoder`."""
+    where = " (PENet's kernel_trans(kernel, weight))"
+    k = kernel_size_from_channels("kernel", kernel, True, "(B,k*k,H,W)", where)
+    check_shape("weight", weight, (k * k, k * k, k, k), f"(k*k,k*k,k,k), encoder({k})'s", where)
     return F.conv2d(kernel, weight.to(kernel), stride=1, padding=(k - 1) // 2)
