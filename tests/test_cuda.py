@@ -360,3 +360,63 @@ def test_call_graphs_replay_what_the_launches_do(monkeypatch, case):
             assert torch.equal(a, b)
     graphs = warp_launch._LOCAL.graphs.by_shape
     assert sum(len(v) for v in graphs.values()) >= 1
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize(
+    "value", [float("nan"), float("inf"), float("-inf"), 1e30], ids=["nan", "+inf", "-inf", "1e30"]
+)
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_deformable_warp_non_finite_offsets_on_cuda(value, iterations, deterministic):
+    """docs/design.md, "The op": a sample at a NaN or ±Inf offset is NaN; on CUDA the float to
+    int conversion of a NaN would give 0 (an index inside the image), so this is where a missing
+    check would show as a finite, wrong value. Both backwards agree with the reference."""
+    from sspn_ops import deformable_propagate
+
+    x, aff, off, sparse, sw = _deformable_inputs(H=9, W=8)
+    bad = [(0, 2, 0, 1, 3), (0, 6, 1, 1, 3), (1, 4, 1, 8, 0), (1, 0, 0, 0, 7)]  # (b, pos, dy|dx, row, col)
+    for b, pos, comp, r, c in bad:
+        off[b, 2 * pos + comp, r, c] = value
+    ts = [t.requires_grad_() for t in (x, aff, off, sparse, sw)]
+    kw = dict(iterations=iterations, sparse=ts[3], sparse_weight=ts[4])
+    out = deformable_propagate(*ts[:3], backend="warp", **kw)
+    ref = deformable_propagate(*ts[:3], backend="reference", **kw)
+    if iterations == 1 and value != 1e30:
+        for b, _, _, r, c in bad:
+            assert torch.isnan(out[b, :, r, c]).all()
+        assert int(torch.isnan(out).sum()) == len(bad) * x.shape[1]
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, equal_nan=True)
+    g = torch.ones_like(out)
+    for a, b in zip(torch.autograd.grad(out, ts, g), torch.autograd.grad(ref, ts, g)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-9, equal_nan=True)
+
+
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_channels_last_and_transposed_inputs_on_cuda(backend):
+    """Both ops take channels_last and strided inputs on CUDA: forward and gradients equal the
+    contiguous call's."""
+    from sspn_ops import deformable_propagate
+
+    case = Case(height=11, width=9, channels=2, iterations=3)
+    inputs = make_inputs(case, device="cuda")
+    layouts = (
+        lambda t: t.contiguous(memory_format=torch.channels_last),
+        lambda t: t.transpose(2, 3).contiguous().transpose(2, 3),
+    )
+    names = ("x", "affinity", "confidence", "sparse", "sparse_weight")
+
+    def dilated(*t):
+        return call(dilated_propagate, dict(zip(names, t)), case, backend=backend)
+
+    def deformable(x, aff, off, sparse, sw):
+        return deformable_propagate(x, aff, off, iterations=2, sparse=sparse, sparse_weight=sw, backend=backend)
+
+    for layout in layouts:
+        for op, ts in ((dilated, [inputs[n] for n in names]), (deformable, _deformable_inputs(H=11, W=9))):
+            plain = [t.detach().clone().requires_grad_() for t in ts]
+            odd = [layout(t.detach()).requires_grad_() for t in ts]
+            want, got = op(*plain), op(*odd)
+            g = torch.randn_like(want)
+            assert torch.equal(got, want)
+            for a, b in zip(torch.autograd.grad(got, odd, layout(g)), torch.autograd.grad(want, plain, g)):
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
