@@ -34,7 +34,7 @@ for name in "$@"; do
         --impls warp,warp+graph,reference,compiled,compiled+graph --no-host --json "$OUT/bench_sspn.json" ;;
     bench_cspn) stage bench_cspn 200 python3 -m sspn_ops bench --device cuda --workloads cspn --repeat 100 --warmup 5 --quiet \
         --impls warp,warp+graph,reference,compiled,compiled+graph --no-host ;;
-    tests) stage tests 300 python3 -m pytest -q -x tests/test_cuda.py tests/test_fast_path.py tests/test_warp_launch.py -p no:cacheprovider ;;
+    tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py tests/test_warp_launch.py -p no:cacheprovider ;;
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
     levels) stage levels 200 python3 benchmarks/step_levels.py --variants 256x4,256x2p2,256x4p2,256x2p4 ;;
