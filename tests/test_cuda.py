@@ -384,7 +384,7 @@ def test_deformable_warp_non_finite_offsets_on_cuda(value, iterations, determini
     if iterations == 1 and value != 1e30:
         for b, _, _, r, c in bad:
             assert torch.isnan(out[b, :, r, c]).all()
-        assert int(torch.isnan(out).sum()) == len(bad) * x.shape[1]
+        assert int(torch.isnan(out).sum()) == len({(b, r, c) for b, _, _, r, c in bad}) * x.shape[1]
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, equal_nan=True)
     g = torch.ones_like(out)
     for a, b in zip(torch.autograd.grad(out, ts, g), torch.autograd.grad(ref, ts, g)):

@@ -39,25 +39,36 @@ def kernels(dtype, k: int) -> dict:
     def sample_cell(off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, H: int, W: int, d: int):
         """The bilinear cell of window position `pos` of pixel (r, col), sampled at
         p + p_pos + offset: its top-left corner (y0, x0), the fractions (ly, lx), and 1 where
-        the position is NaN or +-Inf (docs/design.md, "The op": the sample is NaN). Such a
-        cell is placed at (-2, -2), all four corners outside, so no index is made from a NaN
-        (its conversion to int is undefined) and no scatter or CSR entry comes from it; a
-        finite position far outside is clamped to just outside, where int() cannot overflow.
-        r + (pos//k - half)*d fits in int32: contract.max_dilation."""
+        the position is NaN or +-Inf (docs/design.md, "The op": the sample is NaN), 0 elsewhere.
+
+        The position is clamped to [-2, H+1] x [-2, W+1] before its floor becomes an int:
+        Warp's float clamp takes the non-NaN operand (fmin/fmax), so a NaN lands at -2 and an
+        Inf at a border just outside, with all four corners outside and finite fractions; no
+        int is made from a NaN or an out-of-range float (undefined behaviour), and such a
+        sample is never scattered or listed. r + (pos//k - half)*d fits in int32:
+        contract.max_dilation."""
         P = H * W
         o = (b * 2 * kk + 2 * pos) * P + pix
         py = dtype(r + (pos // k - half) * d) + off[o]
         px = dtype(col + (pos % k - half) * d) + off[o + P]
-        bad = 0
-        if not (wp.isfinite(py) and wp.isfinite(px)):
-            bad = 1
-            py = dtype(-2.0)
-            px = dtype(-2.0)
+        bad = wp.where(wp.isfinite(py) and wp.isfinite(px), 0, 1)
         py = wp.clamp(py, dtype(-2.0), dtype(H + 1))
         px = wp.clamp(px, dtype(-2.0), dtype(W + 1))
         fy = wp.floor(py)
         fx = wp.floor(px)
         return int(fy), int(fx), py - fy, px - fx, bad
+
+    @wp.func
+    def sample_cell_nan(
+        off: wp.array(dtype=dtype), b: int, pix: int, r: int, col: int, pos: int, H: int, W: int, d: int
+    ):
+        """sample_cell for the forward's gather: a NaN sample's cell is moved to (0, 0), always
+        inside the image, with NaN fractions, so that its corner weights and hence its value are
+        NaN with nothing kept aside for the corner loop (a separate NaN select after it cost the
+        step a quarter of its time on an H100)."""
+        y0, x0, ly, lx, bad = sample_cell(off, b, pix, r, col, pos, H, W, d)
+        nan = dtype(wp.nan)
+        return wp.where(bad != 0, 0, y0), wp.where(bad != 0, 0, x0), wp.where(bad != 0, nan, ly), lx
 
     @wp.func
     def corner_weights(c: int, ly: dtype, lx: dtype):
@@ -98,7 +109,6 @@ def kernels(dtype, k: int) -> dict:
         P = H * W
         b, pix, r, col = pixel_of(tid, H, W)
         zero = dtype(0.0)
-        nan = dtype(wp.nan)
         s = zero
         if blend != 0:
             s = sw[b * P + pix]
@@ -106,7 +116,7 @@ def kernels(dtype, k: int) -> dict:
             plane = s_base + (b * C + ch) * P
             acc = zero
             for pos in range(kk):
-                y0, x0, ly, lx, bad = sample_cell(off, b, pix, r, col, pos, H, W, d)
+                y0, x0, ly, lx = sample_cell_nan(off, b, pix, r, col, pos, H, W, d)
                 v = zero
                 for c in range(4):
                     yy = y0 + c // 2
@@ -115,7 +125,7 @@ def kernels(dtype, k: int) -> dict:
                     ok = corner_ok(yy, xx, H, W)
                     val = S[plane + wp.clamp(yy, 0, H - 1) * W + wp.clamp(xx, 0, W - 1)]
                     v += wp.where(ok != 0, wy * wx * val, zero)
-                acc += aff[(b * kk + pos) * P + pix] * wp.where(bad != 0, nan, v)
+                acc += aff[(b * kk + pos) * P + pix] * v
             i = (b * C + ch) * P + pix
             if write_y != 0:
                 y[y_base + i] = acc
