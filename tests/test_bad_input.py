@@ -401,3 +401,22 @@ def test_numpy_integers_in_the_modules_and_the_schedule():
     sched = CoarseToFinePropagation(np.int64(2), [np.int64(2), np.int32(3)])
     want = CoarseToFinePropagation(2, [2, 3])(inputs["x"][..., ::2, ::2], [small, inputs["affinity"]])
     assert torch.equal(sched(inputs["x"][..., ::2, ::2], [small, inputs["affinity"]]), want)
+
+
+def test_kernels_entry_points_check_the_reach_themselves():
+    """The C++ configuration check refuses what contract.max_dilation refuses, for direct
+    callers of _C (the op's own calls never get there)."""
+    from sspn_ops.backends.cpu import _C
+
+    x, a, out = torch.zeros(1, 1, 6, 5), torch.zeros(1, 8, 6, 5), torch.zeros(1, 1, 6, 5)
+    ptrs = [x.data_ptr(), a.data_ptr(), 0, 0, 0, out.data_ptr(), 0]
+    message = (
+        r"dilation\*\(kernel_size/2\) \+ max\(H, W\) must be <= 2147483647, got dilation 2147483642 with kernel_size 3"
+    )
+    with pytest.raises(ValueError, match=message + r" and a 6x5 image"):
+        _C.forward_ptr(False, 1, 1, 6, 5, 8, *ptrs, 3, 2**31 - 6, 1, "current", "replicate", "after", 1)
+    _C.forward_ptr(False, 1, 1, 6, 5, 8, *ptrs, 3, 2**31 - 7, 1, "current", "replicate", "after", 1)
+    aff, off = torch.zeros(1, 9, 6, 5), torch.zeros(1, 18, 6, 5)
+    dptrs = [x.data_ptr(), aff.data_ptr(), off.data_ptr(), 0, 0, out.data_ptr(), 0]
+    with pytest.raises(ValueError, match=message):
+        _C.deformable_forward_ptr(False, 1, 1, 6, 5, dptrs, 3, 2**31 - 6, 1, "before", 1)

@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/reach.h"
 #include "common/workspace.h"
 
 namespace sspn {
@@ -173,7 +174,7 @@ std::string validate(const DeformableConfig& cfg) {
     return "kernel_size must be a positive odd number, got " + std::to_string(cfg.kernel_size);
   if (cfg.dilation < 1) return "dilation must be >= 1, got " + std::to_string(cfg.dilation);
   if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
-  return "";
+  return validate_reach(cfg.kernel_size, cfg.dilation, cfg.height, cfg.width);
 }
 
 template <typename T>

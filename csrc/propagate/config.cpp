@@ -5,6 +5,8 @@
 
 #include <string>
 
+#include "common/reach.h"
+
 namespace sspn {
 
 std::string validate(const PropagateConfig& cfg) {
@@ -14,6 +16,8 @@ std::string validate(const PropagateConfig& cfg) {
            std::to_string(cfg.kernel_size);
   if (cfg.dilation < 1) return "dilation must be >= 1, got " + std::to_string(cfg.dilation);
   if (cfg.iterations < 0) return "iterations must be >= 0, got " + std::to_string(cfg.iterations);
+  const std::string reach = validate_reach(cfg.kernel_size, cfg.dilation, cfg.height, cfg.width);
+  if (!reach.empty()) return reach;
   const int kk = cfg.kernel_size * cfg.kernel_size;
   if (cfg.affinity_channels != kk - 1 && cfg.affinity_channels != kk)
     return "affinity has " + std::to_string(cfg.affinity_channels) + " channels, expected " + std::to_string(kk - 1) +
