@@ -133,10 +133,10 @@ def _backward(
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
+    check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")  # before allocating
     ga, go = zeros_c(affinity), zeros_c(offset)
     gs = None if sparse is None else zeros_c(sparse)
     gsw = None if sparse_weight is None else zeros_c(sparse_weight)
-    check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")
     ctx = context(x, KERNELS, (kernel_size,))
     first = FirstCall(ctx)
     g = dict(

@@ -138,11 +138,11 @@ def _backward(
         raise RuntimeError(IMPORT_ERROR)
     B, C, H, W = x.shape
     T = iterations
+    check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)  # before allocating
     gx, ga = empty_c(x), empty_c(affinity)
     gq = empty_like_or_none(confidence)
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
-    check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
