@@ -26,6 +26,7 @@ holds them (one definition for ``sspn-ops eval``, ``train``, ``complete --gt`` a
 
 from __future__ import annotations
 
+import numbers
 from typing import Optional, Union
 
 import numpy as np
@@ -124,7 +125,8 @@ def depth_metrics(
             raise ValueError(f"mask must have gt's shape {tuple(gt.shape)}, got {tuple(mask.shape)}")
         valid &= m != 0
     if max_depth is not None:
-        if not (isinstance(max_depth, (int, float)) and max_depth > 0):
+        # Any real number but a bool, as the op's contract takes scalars (NumPy's np.float32 too).
+        if not (isinstance(max_depth, numbers.Real) and not isinstance(max_depth, bool) and max_depth > 0):
             raise ValueError(f"max_depth must be a positive number of metres or None, got {max_depth!r}")
         valid &= g <= max_depth
     v = valid.to(torch.float64)

@@ -194,3 +194,16 @@ def test_complete_gt_prints_the_kitti_table_for_kitti_depth(real_data, tmp_path,
     head, _, row = capsys.readouterr().out.splitlines()[-3:]
     assert head.split()[1:3] == ["RMSE", "m"] and "δ1.25³ %" in head
     assert float(row.split()[1]) == pytest.approx(rmse_mm / 1000, abs=1e-3)
+
+
+def test_max_depth_takes_any_real_number_but_a_bool():
+    import numpy as np
+
+    from sspn_ops.metrics import depth_metrics
+
+    gt = torch.tensor([[1.0, 2.0], [3.0, 20.0]])
+    pred = gt.clone()
+    pred[1, 1] = 40.0  # wrong only beyond the cap
+    assert depth_metrics(pred, gt, max_depth=np.float32(10.0))["rmse"] == 0.0
+    with pytest.raises(ValueError, match="max_depth must be a positive number of metres or None, got True"):
+        depth_metrics(pred, gt, max_depth=True)
