@@ -3,7 +3,7 @@
 # stage, grouped into device calls of under 10 minutes, on a warm machine with Warp installed:
 #   bash benchmarks/gpu_callpath.sh host bench_sspn bench_cspn     # call cost, first call, eager/graph/compiled
 #   bash benchmarks/gpu_callpath.sh tests deformable train_profile # CUDA tests, NLSPN-18, training-step share
-#   bash benchmarks/gpu_callpath.sh levels profile                 # per-scale steps and launch variants, kernels
+#   bash benchmarks/gpu_callpath.sh levels profile hostprof        # per-scale steps and pixel orders, kernels, host
 #   bash benchmarks/gpu_callpath.sh ncu ncu_nlspn                  # bandwidth of every kernel (Nsight Compute)
 # Logs under $OUT (one file per stage); each stage has its own time limit so that one slow stage
 # cannot cost the others.
@@ -30,7 +30,7 @@ stage() {  # stage NAME SECONDS COMMAND...
   grep -v -e Warning -e warn -e "^Module" "$OUT/$name.txt" | tail -40
   [ $rc -eq 0 ] || echo "!! $name exited with $rc"
 }
-[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels profile ncu ncu_nlspn)"; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
@@ -38,16 +38,22 @@ for name in "$@"; do
         --impls warp,warp+graph,reference,compiled,compiled+graph --no-host --json "$OUT/bench_sspn.json" ;;
     bench_cspn) stage bench_cspn 200 python3 -m sspn_ops bench --device cuda --workloads cspn --repeat 100 --warmup 5 --quiet \
         --impls warp,warp+graph,reference,compiled,compiled+graph --no-host ;;
-    tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py tests/test_warp_launch.py -p no:cacheprovider ;;
+    tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py -p no:cacheprovider ;;
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
-    levels) stage levels 200 python3 benchmarks/step_levels.py --variants 256x4,256x2p2,256x4p2,256x2p4 ;;
+    levels) stage levels 420 python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" \
+        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4,256x4t64r2,256x4t64r4 ;;
+    hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
     # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward
     # (Nsight Compute; summarised per kernel and scale by benchmarks/ncu_summary.py on this machine).
     ncu) stage ncu 300 ncu --clock-control none --csv --page raw --print-units base \
         -k 'regex:(blend|forward_step|backward_step|accumulate|confidence_grad|centre_weight|apply_confidence)' \
         --metrics "$NCU_METRICS" --launch-skip 240 --launch-count 80 \
+        python3 benchmarks/profile_gpu.py --runs 1 --impl warp --mode forward+backward ;;
+    # The step kernels alone (the last of four forward+backward runs: 32 forward and 32 backward steps).
+    ncu_steps) stage ncu_steps 240 ncu --clock-control none --csv --page raw --print-units base \
+        -k 'regex:(forward_step|backward_step)' --metrics "$NCU_METRICS" --launch-skip 192 --launch-count 64 \
         python3 benchmarks/profile_gpu.py --runs 1 --impl warp --mode forward+backward ;;
     # The same for NLSPN's 18 deformable steps (the Warp kernels only: step, param_grad, blend_grad).
     ncu_nlspn) stage ncu_nlspn 300 ncu --clock-control none --csv --page raw --print-units base \

@@ -6,13 +6,19 @@ that the next optimisation targets the right one. Run on the GPU machine:
     python3 benchmarks/profile_gpu.py --impl warp --workload sspn --mode forward+backward
     ncu --clock-control none -k regex:forward_step python3 benchmarks/profile_gpu.py --runs 1
 
-Prints one row per kernel name: launches per run, mean and total microseconds per run.
+Prints one row per kernel name: launches per run, mean and total microseconds per run. With
+--host, where an eager run's host time goes instead: the wall time of a run against its
+kernels' time, and the operators and Python-level calls by self CPU time (torch.profiler with
+CPU activity and Python stacks):
+
+    python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import time
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -30,6 +36,7 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=640)
     ap.add_argument("--width", type=int, default=960)
     ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--host", action="store_true", help="profile the host (CPU) side of eager runs instead")
     args = ap.parse_args()
     device = torch.device("cuda")
     wl = WORKLOADS[args.workload]
@@ -38,6 +45,9 @@ def main() -> None:
     for _ in range(3):
         step()
     torch.cuda.synchronize()
+    if args.host:
+        host_profile(step, args)
+        return
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         for _ in range(args.runs):
             step()
@@ -57,6 +67,27 @@ def main() -> None:
     print(f"{'kernel':70s} {'launches':>8s} {'mean us':>8s} {'us/run':>8s}")
     for name, (n, us) in rows:
         print(f"{name:70s} {n / args.runs:8.1f} {us / n:8.2f} {us / args.runs:8.1f}")
+
+
+def host_profile(step, args) -> None:
+    """Wall time per run (synchronised once at the end, so the host can run ahead of the GPU),
+    then the top operators by self CPU time over the profiled runs."""
+    t0 = time.perf_counter()
+    for _ in range(args.runs):
+        step()
+    torch.cuda.synchronize()
+    wall = (time.perf_counter() - t0) * 1e6 / args.runs
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for _ in range(args.runs):
+            step()
+        torch.cuda.synchronize()
+    events = prof.key_averages()
+    gpu = sum(getattr(e, "self_device_time_total", 0) for e in events) / args.runs
+    print(
+        f"{args.impl} {args.workload} {args.mode} {args.batch}x{args.height}x{args.width} on "
+        f"{torch.cuda.get_device_name()}: {wall:.1f} us wall per run (unprofiled), {gpu:.1f} us of kernels"
+    )
+    print(events.table(sort_by="self_cpu_time_total", row_limit=30, max_name_column_width=60))
 
 
 if __name__ == "__main__":

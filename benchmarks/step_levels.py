@@ -5,13 +5,18 @@ CUDA graph and replayed; the step time is the replay time over 80. The bytes a s
 (8 affinity planes, confidence, sparse, its weight, state in and out: 13 planes) over that time
 give an effective bandwidth, set against a device-to-device copy measured in the same run.
 
-Launch variants (threads per block, minimum resident blocks per multiprocessor, which caps the
-registers at 65536 / (threads x blocks), and optionally "pN", N pixels per thread of the forward
-step) each run in a fresh process with its own Warp kernel
-cache, so that no compiled module is shared between variants.
+With --backward, the same 8 steps forward and backward (gradients of the state, affinity,
+confidence, sparse input and its weight) are timed too; (that - forward) / 8 is the backward's
+cost a step, its accumulation and confidence passes included.
 
-Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,128x8,512x2,256x8,256x2]
-        [--compiled]  (also torch.compile of the reference at each scale: four compiles)
+Launch variants (threads per block, minimum resident blocks per multiprocessor, which caps the
+registers at 65536 / (threads x blocks), and optionally "tWrR": the pixel order of
+dilated_kernels.TILE_W = W, TILE_ROWS = R, tiles W pixels wide, R pixels per thread) each run in
+a fresh process with its own Warp kernel cache, so that no compiled module is shared between
+variants.
+
+Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,256x4t32r2,...]
+        [--backward] [--compiled]  (also torch.compile of the reference at each scale: four compiles)
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -27,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LEVELS = [(80, 120, 2), (160, 240, 3), (320, 480, 4), (640, 960, 5)]  # (H, W, dilation)
 PLANES = 13
 REPS, STEPS = 10, 8
+VARIANT = re.compile(r"(\d+)x(\d+)(?:t(\d+)r(\d+))?$")
 
 
 def level_inputs(H, W, device):
@@ -59,29 +66,34 @@ def graph_ms(fn, device) -> float:
     return statistics.median(cuda_event_times(captured(many, device), repeat=20))
 
 
-def measure(prop) -> list[dict]:
+def measure(prop, backward: bool = False) -> list[dict]:
     import torch
 
     device = torch.device("cuda")
     rows = []
     for H, W, d in LEVELS:
-        x, aff, conf, sparse, sw = level_inputs(H, W, device)
+        inputs = level_inputs(H, W, device)
 
-        def once():
+        def run(x, aff, conf, sparse, sw):
+            return prop(
+                x, aff, kernel_size=3, dilation=d, iterations=STEPS, confidence=conf, sparse=sparse, sparse_weight=sw
+            )
+
+        def forward():
             with torch.no_grad():
-                prop(
-                    x,
-                    aff,
-                    kernel_size=3,
-                    dilation=d,
-                    iterations=STEPS,
-                    confidence=conf,
-                    sparse=sparse,
-                    sparse_weight=sw,
-                )
+                run(*inputs)
 
-        us = graph_ms(once, device) * 1000 / (REPS * STEPS)
-        rows.append({"H": H, "W": W, "dilation": d, "us_per_step": us, "GBps": PLANES * H * W * 4 / (us * 1e3)})
+        us = graph_ms(forward, device) * 1000 / (REPS * STEPS)
+        row = {"H": H, "W": W, "dilation": d, "us_per_step": us, "GBps": PLANES * H * W * 4 / (us * 1e3)}
+        if backward:
+            leaves = [t.detach().requires_grad_() for t in inputs]
+
+            def both():
+                out = run(*leaves)
+                torch.autograd.grad(out, leaves, torch.ones_like(out))
+
+            row["backward_us_per_step"] = graph_ms(both, device) * 1000 / (REPS * STEPS) - us
+        rows.append(row)
     return rows
 
 
@@ -94,24 +106,51 @@ def copy_GBps() -> float:
     return 2 * src.numel() * 4 / (ms * 1e6)
 
 
-def child(variant: str) -> None:
-    """One launch variant, in this process: patch the block size and launch bounds before any
-    kernel is built, print the rows as JSON."""
+def child(variant: str, backward: bool) -> None:
+    """One launch variant, in this process: patch the block size, launch bounds and pixel
+    order before any kernel is built, print the rows as JSON."""
     import warp as wp
 
-    shape, _, pixels = variant.partition("p")
-    block, blocks = (int(v) for v in shape.split("x"))
+    block, blocks, tile_w, rows = (int(v) if v else 0 for v in VARIANT.match(variant).groups())
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_{variant}"
     wp.config.quiet = True
     from sspn_ops import dilated_propagate
     from sspn_ops.backends.warp import dilated_kernels as wk
 
-    wk.FORWARD_PIXELS = int(pixels or 1)
+    wk.TILE_W, wk.TILE_ROWS, wk.ROWS_FROM = tile_w, rows or 1, 0  # rows at every scale
     wk.BLOCK = block
     wk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **wk.OPTIONS)
     wk.HEAVY_KERNEL = wp.kernel(launch_bounds=(block, max(1, blocks // 2)), **wk.OPTIONS)
-    rows = measure(lambda *a, **k: dilated_propagate(*a, backend="warp", **k))
+    rows = measure(lambda *a, **k: dilated_propagate(*a, backend="warp", **k), backward)
     print("ROWS" + json.dumps(rows))
+
+
+def pick(table: dict) -> tuple[str, int, int, int]:
+    """The pixel order of the 256x4 variants with the least forward (+backward) time over the 32
+    steps: (variant, TILE_W, TILE_ROWS, ROWS_FROM), ROWS_FROM the smallest grid from which its
+    rows beat one row a thread of the same tile width at every larger scale."""
+
+    def cost(row):
+        return row["us_per_step"] + row.get("backward_us_per_step", 0.0)
+
+    parsed = {v: [int(g) if g else 0 for g in VARIANT.match(v.split()[-1]).groups()] for v in table if v != "compiled"}
+    shipped = {v: p for v, p in parsed.items() if p[:2] == [256, 4]}
+    best = min(shipped, key=lambda v: sum(cost(r) for r in table[v]))
+    _, _, tile_w, rows = shipped[best]
+    rows = rows or 1
+    one = next((v for v, p in shipped.items() if p[2] == tile_w and (p[3] or 1) == 1), None)
+    rows_from = 0
+    if rows > 1 and one is not None:
+        # Scales run coarse to fine; keep one row a thread below the first scale from which
+        # the best variant wins at every finer scale.
+        pairs = list(zip(table[best], table[one]))
+        for i, (r, _) in enumerate(pairs):
+            if all(cost(a) <= cost(b) for a, b in pairs[i:]):
+                rows_from = r["H"] * r["W"] if i else 0
+                break
+        else:
+            rows_from = 2**62
+    return best, tile_w, rows, rows_from
 
 
 def main() -> int:
@@ -119,25 +158,25 @@ def main() -> int:
     ap.add_argument(
         "--variants",
         default="256x4,128x8,512x2,256x8,256x2",
-        help="threads x minimum blocks per multiprocessor [p pixels per thread of the forward step]; "
-        "256x4 (one pixel) is the shipped one",
+        help="threads x minimum blocks per multiprocessor [tTILE_WrROWS: tiled pixel order]; "
+        "256x4 (row order) is the shipped launch shape",
     )
+    ap.add_argument("--backward", action="store_true", help="also time forward+backward (8 steps)")
     ap.add_argument("--compiled", action="store_true", help="also torch.compile(reference) at each scale")
+    ap.add_argument("--json", help="also write the rows of every variant to this file")
+    ap.add_argument("--pick", help="write the chosen 'TILE_W TILE_ROWS ROWS_FROM' of the 256x4 variants to this file")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        child(args.child)
+        child(args.child, args.backward)
         return 0
     variants = [s for s in args.variants.split(",") if s]
     for v in variants:
-        shape, _, pixels = v.partition("p")
-        parts = shape.split("x")
-        if (
-            len(parts) != 2
-            or not all(p.isdigit() and int(p) > 0 for p in parts)
-            or not (pixels == "" or pixels.isdigit())
-        ):
-            ap.error(f"--variants: {v!r} is not THREADSxBLOCKS[pPIXELS] (e.g. 256x4 or 256x2p2)")
+        m = VARIANT.match(v)
+        if m is None or any(g is not None and int(g) <= 0 for g in m.groups()):
+            ap.error(f"--variants: {v!r} is not THREADSxBLOCKS[tTILE_WrROWS] (e.g. 256x4 or 256x4t32r2)")
+        if m.group(3) and int(m.group(1)) % int(m.group(3)):
+            ap.error(f"--variants: {v!r}: the tile width must divide the threads per block")
     import torch
 
     print(
@@ -147,7 +186,8 @@ def main() -> int:
     table = {}
     for v in variants:
         env = dict(os.environ, PYTHONPATH=f"{ROOT}:{os.environ.get('PYTHONPATH', '')}")
-        res = subprocess.run([sys.executable, __file__, "--child", v], capture_output=True, text=True, env=env)
+        cmd = [sys.executable, __file__, "--child", v] + (["--backward"] if args.backward else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         line = next((ln for ln in res.stdout.splitlines() if ln.startswith("ROWS")), None)
         if line is None:
             print(f"warp {v}: failed ({res.returncode}): {res.stderr.strip().splitlines()[-1:]}")
@@ -158,13 +198,25 @@ def main() -> int:
 
         fn = torch.compile(reference.dilated_propagate, fullgraph=True, dynamic=False)
         try:
-            table["compiled"] = measure(fn)
+            table["compiled"] = measure(fn, args.backward)
         except Exception as exc:  # report it and keep the warp rows
             print(f"compiled: failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
     print(f"{'impl':14s}" + "".join(f"{f'{W}x{H} d{d}':>22s}" for H, W, d in LEVELS) + f"{'sum of 32 steps':>18s}")
     for name, rows in table.items():
         cells = "".join(f"{r['us_per_step']:8.2f} us {r['GBps']:6.0f} GB/s" for r in rows)
         print(f"{name:14s}{cells}{sum(r['us_per_step'] for r in rows) * STEPS:15.1f} us")
+    if args.json:
+        Path(args.json).write_text(json.dumps(table, indent=1))
+    if any(v != "compiled" for v in table):
+        best, tile_w, rows, rows_from = pick({k[len("warp ") :] if k != "compiled" else k: v for k, v in table.items()})
+        print(f"least time a 32-step schedule: {best}: TILE_W = {tile_w}, TILE_ROWS = {rows}, ROWS_FROM = {rows_from}")
+        if args.pick:
+            Path(args.pick).write_text(f"{tile_w} {rows} {rows_from}\n")
+    if args.backward:
+        print("backward, us a step (forward+backward minus forward, over 8 steps)")
+        for name, rows in table.items():
+            cells = "".join(f"{r['backward_us_per_step']:22.2f}" for r in rows)
+            print(f"{name:14s}{cells}{sum(r['backward_us_per_step'] for r in rows) * STEPS:15.1f} us")
     return 0
 
 

@@ -1,5 +1,5 @@
-"""backends/warp/launcher.py: recorded launches with parameters set by name, and the forward step's
-pixels-per-thread variants, on Warp's CPU device (the CUDA runs are in test_cuda.py)."""
+"""backends/warp/launcher.py: recorded launches with parameters set by name, and the kernels'
+tiled pixel orders, on Warp's CPU device (the CUDA runs are in test_cuda.py)."""
 
 import pytest
 import torch
@@ -29,9 +29,17 @@ def fresh_kernels():
     forget()
 
 
-@pytest.mark.parametrize("pixels", [2, 3])
-def test_forward_step_with_several_pixels_per_thread(monkeypatch, fresh_kernels, pixels):
-    monkeypatch.setattr(fresh_kernels, "FORWARD_PIXELS", pixels)
+@pytest.mark.parametrize(
+    "tile_w, rows, block",
+    [(4, 1, 16), (4, 3, 16), (32, 2, 256)],
+    ids=["4x4-tiles", "4x12-tiles", "32x16-tiles"],
+)
+def test_tiled_pixel_orders_match_the_reference(monkeypatch, fresh_kernels, tile_w, rows, block):
+    """Tiles smaller than the cases' images (several tiles a side, partial tiles at the
+    right and bottom edges) and larger ones (a single partial tile)."""
+    monkeypatch.setattr(fresh_kernels, "TILE_W", tile_w)
+    monkeypatch.setattr(fresh_kernels, "TILE_ROWS", rows)
+    monkeypatch.setattr(fresh_kernels, "BLOCK", block)
     for case in OPTION_CASES[::37] + FUSED_CASES[:2] + EDGE_CASES[:4]:
         inputs = make_inputs(case, requires_grad=True)
         got = call(dilated_propagate, inputs, case, backend="warp")

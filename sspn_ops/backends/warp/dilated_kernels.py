@@ -70,10 +70,53 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
 OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
 KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **OPTIONS)  # <= 64 registers
 HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)  # <= 128: per-pixel accumulators
-# Pixels per thread of the forward step: thread t computes pixels t, t + s, t + 2s, ... (s the
-# launch size, so each of its loads stays coalesced across the warp), with more independent
-# loads in flight per thread. A compile-time constant (benchmarks/step_levels.py varies it).
-FORWARD_PIXELS = 1
+# Pixel order of the gathering kernels (compile-time constants; benchmarks/step_levels.py
+# varies them). TILE_W = 0: pixel tid, row after row, so a block of 256 covers part of one
+# image row and its neighbours d rows up and down are read by other blocks, on other
+# multiprocessors: every gathered value crosses L2 about three times (Nsight Compute: 88 MB
+# of L2 traffic for 32 MB of planes at full resolution). TILE_W > 0: a block covers a tile
+# TILE_W pixels wide (a warp reads one coalesced row segment of it) and
+# BLOCK // TILE_W * TILE_ROWS rows tall, each thread TILE_ROWS pixels a column apart, so that
+# the rows a tile gathers from its own neighbours are in its multiprocessor's L1. Only the
+# step kernels (launched T times a scale) take several rows a thread, and only on grids of at
+# least ROWS_FROM pixels: a small grid has too few blocks to fill the machine as it is.
+TILE_W = 0
+TILE_ROWS = 1
+ROWS_FROM = 0
+
+
+def step_rows(B: int, H: int, W: int) -> int:
+    """Pixels per thread of the step kernels on a (B, H, W) grid."""
+    return TILE_ROWS if TILE_W > 0 and B * H * W >= ROWS_FROM else 1
+
+
+@wp.func
+def tile_pixel(tid: int, j: int, rows: int, tile_w: int, block: int, H: int, W: int):
+    """Batch index, index within the plane, row, column and validity of the j-th pixel of
+    thread `tid` (see TILE_W; `rows` pixels per thread, tile_w 0 for row order, one pixel)."""
+    if tile_w == 0:
+        b, rem, r, col = pixel_of(tid, H, W)
+        return b, rem, r, col, True
+    ly_n = block // tile_w
+    blk = tid // block
+    lane = tid - blk * block
+    nx = (W + tile_w - 1) // tile_w
+    ny = (H + ly_n * rows - 1) // (ly_n * rows)
+    b = blk // (nx * ny)
+    t = blk - b * nx * ny
+    ty = t // nx
+    ly = lane // tile_w
+    r = ty * ly_n * rows + ly + j * ly_n
+    col = (t - ty * nx) * tile_w + lane - ly * tile_w
+    return b, r * W + col, r, col, r < H and col < W
+
+
+def launch_size(B: int, H: int, W: int, rows: int = 1) -> int:
+    """Threads of a launch of a kernel that maps pixels with tile_pixel, `rows` per thread."""
+    if TILE_W == 0:
+        return B * H * W
+    tall = BLOCK // TILE_W * rows
+    return B * -(-W // TILE_W) * -(-H // tall) * BLOCK
 
 
 @functools.lru_cache(maxsize=None)
@@ -137,12 +180,14 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        tid: int,
+        b: int,
+        rem: int,
+        r: int,
+        col: int,
     ):
         # Branch-free: every load uses an in-image (clamped) index and is issued whatever the
         # flags, so that the two dozen loads of a pixel are in flight together; masks select.
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
         s_base = (s_slot * B + b) * C * P
         o_base = (o_slot * B + b) * C * P
         a_base = b * K * P + rem
@@ -180,7 +225,7 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
                 v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
 
-    pixels = FORWARD_PIXELS
+    tile_w, block = TILE_W, BLOCK
 
     @KERNEL
     def forward_step(
@@ -203,35 +248,37 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        stride: int,
+        rows: int,
     ):
-        # stride: the launch size, ceil(B*H*W / pixels). A thread past the end recomputes the
-        # last pixel (the same value written twice) rather than branching around the work.
         tid = wp.tid()
-        last = B * H * W - 1
-        for j in range(pixels):
-            forward_pixel(
-                S,
-                s_slot,
-                x0,
-                aff,
-                conf,
-                sparse,
-                sw,
-                out,
-                o_slot,
-                B,
-                C,
-                H,
-                W,
-                K,
-                d,
-                do_blend,
-                derived,
-                current,
-                has_conf,
-                wp.min(tid + j * stride, last),
-            )
+        for j in range(rows):
+            b, rem, r, col, valid = tile_pixel(tid, j, rows, tile_w, block, H, W)
+            if valid:
+                forward_pixel(
+                    S,
+                    s_slot,
+                    x0,
+                    aff,
+                    conf,
+                    sparse,
+                    sw,
+                    out,
+                    o_slot,
+                    B,
+                    C,
+                    H,
+                    W,
+                    K,
+                    d,
+                    do_blend,
+                    derived,
+                    current,
+                    has_conf,
+                    b,
+                    rem,
+                    r,
+                    col,
+                )
 
     return {"blend": blend, "forward_step": forward_step}
 
@@ -248,6 +295,7 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
     centre = kk // 2
     vecN = wp.types.vector(length=NB, dtype=dtype)
     ivecN = wp.types.vector(length=NB, dtype=wp.int32)
+    tile_w, block = TILE_W, BLOCK
 
     @KERNEL
     def centre_weight(
@@ -261,12 +309,13 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         has_conf: int,
     ):
-        tid = wp.tid()
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
+        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
+        if not valid:
+            return
         a_base = b * K * P + rem
         if derived == 0:
-            wc_out[tid] = aff[a_base + centre * P]
+            wc_out[b * P + rem] = aff[a_base + centre * P]
             return
         wsum = dtype(0.0)
         for n in range(NB):
@@ -279,7 +328,7 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
             if wp.static(zeros != 0):
                 q = wp.where(inside, q, dtype(0.0))
             wsum += wp.where(has_conf != 0, a * q, a)
-        wc_out[tid] = dtype(1.0) - wsum
+        wc_out[b * P + rem] = dtype(1.0) - wsum
 
     @wp.func
     def backward_pixel(
@@ -301,12 +350,14 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        tid: int,
+        b: int,
+        rem: int,
+        r: int,
+        col: int,
     ):
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends.
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
         g_base = (gin_slot * B + b) * C * P
         a_base = b * K * P
         sw_base = b * P * do_blend  # no blend: sparse_weight may be a dummy
@@ -366,28 +417,36 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
+        rows: int,
     ):
-        backward_pixel(
-            gin,
-            gin_slot,
-            wcp,
-            aff,
-            conf,
-            sw,
-            gout,
-            gout_slot,
-            B,
-            C,
-            H,
-            W,
-            K,
-            d,
-            do_blend,
-            derived,
-            current,
-            has_conf,
-            wp.tid(),
-        )
+        tid = wp.tid()
+        for j in range(rows):
+            b, rem, r, col, valid = tile_pixel(tid, j, rows, tile_w, block, H, W)
+            if valid:
+                backward_pixel(
+                    gin,
+                    gin_slot,
+                    wcp,
+                    aff,
+                    conf,
+                    sw,
+                    gout,
+                    gout_slot,
+                    B,
+                    C,
+                    H,
+                    W,
+                    K,
+                    d,
+                    do_blend,
+                    derived,
+                    current,
+                    has_conf,
+                    b,
+                    rem,
+                    r,
+                    col,
+                )
 
     @HEAVY_KERNEL
     def accumulate(
@@ -425,9 +484,10 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         # initial-centre and pre-blend terms of grad_x; grad_affinity = E_n q_n with
         # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1} for t < T-1 and
         # grad_out dL/dS_T; states slot t S_t.
-        tid = wp.tid()
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
+        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
+        if not valid:
+            return
         zero = dtype(0.0)
         one = dtype(1.0)
         a_base = b * K * P + rem
@@ -519,9 +579,10 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
     ):
         # dL/dq(j) = sum_n sum_{i reads j via n} a_n(i) E_n(i); E is laid out as the affinity
         # (the unscaled grad_affinity accumulate wrote).
-        tid = wp.tid()
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
+        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
+        if not valid:
+            return
         total = dtype(0.0)
         for n in range(NB):
             p = window_pos(n, kk)
@@ -539,16 +600,17 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
                     for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
                         src = (b * K + a_ch) * P + ri * W + ci
                         total += aff[src] * E[src]
-        grad_conf[tid] = total
+        grad_conf[b * P + rem] = total
 
     @KERNEL
     def apply_confidence(
         grad_aff: wp.array(dtype=dtype), conf: wp.array(dtype=dtype), H: int, W: int, K: int, d: int, derived: int
     ):
         # grad_affinity_n(i) = E_n(i) * q(i + off_n), in place (0 outside with zero padding).
-        tid = wp.tid()
         P = H * W
-        b, rem, r, col = pixel_of(tid, H, W)
+        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
+        if not valid:
+            return
         for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - half) * d
