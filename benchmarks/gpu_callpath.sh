@@ -42,7 +42,7 @@ for name in "$@"; do
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
     levels) stage levels 420 python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
-        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4,256x4t64r2,256x4t64r4 ;;
+        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4,256x4t64r2 ;;
     hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
     # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward
