@@ -219,7 +219,12 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
                 wsum += w
                 acc += w * v
             wc = wp.where(derived != 0, one - wsum, aff[a_base + centre * P])
-            y = wp.where(current != 0, S[sc + rem], x0[(b * C + ch) * P + rem])
+            # A branch every thread takes alike, so that only one of the two planes is read.
+            y = zero
+            if current != 0:
+                y = S[sc + rem]
+            else:
+                y = x0[(b * C + ch) * P + rem]
             v = wc * y + acc
             if do_blend != 0:
                 v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
