@@ -30,7 +30,7 @@ stage() {  # stage NAME SECONDS COMMAND...
   grep -v -e Warning -e warn -e "^Module" "$OUT/$name.txt" | tail -40
   [ $rc -eq 0 ] || echo "!! $name exited with $rc"
 }
-[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels use_pick profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
@@ -41,8 +41,16 @@ for name in "$@"; do
     tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py -p no:cacheprovider ;;
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
-    levels) stage levels 420 python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
-        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4,256x4t64r2 ;;
+    levels) stage levels 300 python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
+        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4 ;;
+    # Ships the pixel order the levels stage picked (in this checkout only; commit it by hand).
+    use_pick) if [ -s "$OUT/pick.txt" ] || [ -s /tmp/sspn_pick.txt ]; then
+        [ -s "$OUT/pick.txt" ] && cp "$OUT/pick.txt" /tmp/sspn_pick.txt
+        read -r tw tr tf < /tmp/sspn_pick.txt
+        sed -i "s/^TILE_W = .*/TILE_W = $tw/; s/^TILE_ROWS = .*/TILE_ROWS = $tr/; s/^ROWS_FROM = .*/ROWS_FROM = $tf/" \
+          sspn_ops/backends/warp/dilated_kernels.py
+        grep -E "^(TILE_W|TILE_ROWS|ROWS_FROM) =" sspn_ops/backends/warp/dilated_kernels.py | tee "$OUT/use_pick.txt"
+      else echo "!! use_pick: no pick.txt (run the levels stage first)"; fi ;;
     hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
     # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward
