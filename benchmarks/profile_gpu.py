@@ -71,12 +71,17 @@ def main() -> None:
 
 def host_profile(step, args) -> None:
     """Wall time per run (synchronised once at the end, so the host can run ahead of the GPU),
-    then the top operators by self CPU time over the profiled runs."""
+    how the Warp calls ran (per-call graph replays, captures, direct launches), then the top
+    operators by self CPU time over the profiled runs."""
+    from sspn_ops.backends.warp.launcher import graph_outcomes
+
+    graph_outcomes(reset=True)
     t0 = time.perf_counter()
     for _ in range(args.runs):
         step()
     torch.cuda.synchronize()
     wall = (time.perf_counter() - t0) * 1e6 / args.runs
+    outcomes = ", ".join(f"{kind} {how} {n / args.runs:g}" for (kind, how), n in sorted(graph_outcomes().items()))
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
         for _ in range(args.runs):
             step()
@@ -87,6 +92,7 @@ def host_profile(step, args) -> None:
         f"{args.impl} {args.workload} {args.mode} {args.batch}x{args.height}x{args.width} on "
         f"{torch.cuda.get_device_name()}: {wall:.1f} us wall per run (unprofiled), {gpu:.1f} us of kernels"
     )
+    print(f"warp calls per run: {outcomes or 'none'}")
     print(events.table(sort_by="self_cpu_time_total", row_limit=30, max_name_column_width=60))
 
 

@@ -363,6 +363,40 @@ def test_call_graphs_replay_what_the_launches_do(monkeypatch, case):
 
 
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+def test_a_steady_two_scale_loop_replays_its_call_graphs():
+    """In a training-like loop (two scales, an upsampling between, forward and backward) whose
+    buffers repeat from one iteration to the next, every warp call after the first few is a
+    graph replay: neither a capture nor a direct launch."""
+    import torch.nn.functional as F
+
+    from sspn_ops.backends.warp import launcher as warp_launch
+
+    gen = torch.Generator().manual_seed(0)
+    leaves = [
+        torch.rand(1, 1, 20, 30, generator=gen),
+        torch.rand(1, 8, 20, 30, generator=gen) / 8,
+        torch.rand(1, 8, 40, 60, generator=gen) / 8,
+        torch.rand(1, 1, 40, 60, generator=gen),
+    ]
+    x, a0, a1, q1 = (t.cuda().requires_grad_() for t in leaves)
+
+    def once():
+        s = dilated_propagate(x, a0, dilation=2, iterations=4, backend="warp")
+        s = F.interpolate(s, size=(40, 60), mode="bilinear", align_corners=False)
+        s = dilated_propagate(s, a1, dilation=3, iterations=4, confidence=q1, backend="warp")
+        torch.autograd.grad(s.square().sum(), (x, a0, a1, q1))
+
+    for _ in range(6):
+        once()
+    warp_launch.graph_outcomes(reset=True)
+    for _ in range(10):
+        once()
+    torch.cuda.synchronize()
+    outcomes = warp_launch.graph_outcomes()
+    assert outcomes == {("forward", "replay"): 20, ("backward", "replay"): 20}, outcomes
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 @pytest.mark.parametrize(
     "value", [float("nan"), float("inf"), float("-inf"), 1e30], ids=["nan", "+inf", "-inf", "1e30"]
 )

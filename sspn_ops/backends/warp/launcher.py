@@ -23,6 +23,7 @@ Warp is imported and initialised on first use, never by ``import sspn_ops``.
 
 from __future__ import annotations
 
+import collections
 import importlib
 import importlib.util
 import threading
@@ -202,6 +203,11 @@ MAX_GRAPHS = 8  # per shape: a few rotating buffer sets (double buffering, ping-
 MAX_MISSES = 16
 
 
+# (shape key's first item, "replay" | "capture" | "direct") -> calls, over all threads (a
+# backward runs on autograd's device thread): how often the per-call graphs hit.
+_OUTCOMES: collections.Counter = collections.Counter()
+
+
 class _Graphs:
     def __init__(self):
         self.by_shape: dict = {}  # shape key -> {address key: torch.cuda.CUDAGraph}
@@ -223,18 +229,22 @@ def run_chain(like: Tensor, shape_key: tuple, addresses: tuple, launches) -> Non
         # A shape's first call launches directly: it builds or loads the kernels, the recorded
         # launches and the stand-ins, none of which may happen inside a capture.
         graphs.by_shape[shape_key] = {}
+        _OUTCOMES[shape_key[0], "direct"] += 1
         launches(stream(like))
         return
     g = cached.get(addresses)
     if g is not None:
         graphs.misses[shape_key] = 0
+        _OUTCOMES[shape_key[0], "replay"] += 1
         g.replay()  # on torch's current stream
         return
     misses = graphs.misses.get(shape_key, 0)
     if misses >= MAX_MISSES:
+        _OUTCOMES[shape_key[0], "direct"] += 1
         launches(stream(like))
         return
     graphs.misses[shape_key] = misses + 1
+    _OUTCOMES[shape_key[0], "capture"] += 1
     index = like.get_device()
     side = graphs.side.get(index)
     if side is None:
@@ -269,6 +279,15 @@ def run_chain(like: Tensor, shape_key: tuple, addresses: tuple, launches) -> Non
 def clear_graphs() -> None:
     """Drops this thread's cached call graphs."""
     _LOCAL.graphs = _Graphs()
+
+
+def graph_outcomes(reset: bool = False) -> dict:
+    """How CUDA calls ran, over all threads: {(kind, e.g. "forward" or "backward", "replay" |
+    "capture" | "direct"): calls}; `reset` starts the count again."""
+    out = dict(_OUTCOMES)
+    if reset:
+        _OUTCOMES.clear()
+    return out
 
 
 class FirstCall:
