@@ -13,9 +13,12 @@ mkdir -p "$OUT"
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)" | tee -a "$OUT/gpu.txt"
-# (Re)build the extension in place when it is missing or older than any of its sources.
+# (Re)build the extension in place when it is missing or older than any of its sources, unless
+# SSPN_NO_BUILD is set (the Warp stages do not need the CPU backend; the build costs a minute).
 so="$(ls sspn_ops/backends/cpu/_C*.so 2>/dev/null | head -1)"
-if [ -z "$so" ] || [ -n "$(find setup.py csrc python -type f -newer "$so" | head -1)" ]; then
+if [ -n "${SSPN_NO_BUILD:-}" ]; then
+  :
+elif [ -z "$so" ] || [ -n "$(find setup.py csrc python -type f -newer "$so" | head -1)" ]; then
   python3 setup.py -q build_ext --inplace -j 8 > "$OUT/build.log" 2>&1 || { tail -20 "$OUT/build.log"; exit 1; }
 fi
 # Time, traffic, achieved occupancy and L2 hit rate per launch: enough to tell a bandwidth-bound
