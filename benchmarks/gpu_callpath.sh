@@ -37,8 +37,9 @@ stage() {  # stage NAME SECONDS COMMAND...
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
-    bench_sspn) stage bench_sspn 260 python3 -m sspn_ops bench --device cuda --workloads sspn --repeat 100 --warmup 5 --quiet \
-        --impls warp,warp+graph,reference,compiled,compiled+graph --no-host --json "$OUT/bench_sspn.json" ;;
+    bench_sspn) stage bench_sspn 260 python3 -m sspn_ops bench --device cuda --workloads sspn --repeat "${BENCH_REPEAT:-100}" \
+        --warmup 5 --quiet --impls "${BENCH_IMPLS:-warp,warp+graph,reference,compiled,compiled+graph}" --no-host \
+        --json "$OUT/bench_sspn.json" ;;
     bench_cspn) stage bench_cspn 200 python3 -m sspn_ops bench --device cuda --workloads cspn --repeat 100 --warmup 5 --quiet \
         --impls warp,warp+graph,reference,compiled,compiled+graph --no-host ;;
     tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py -p no:cacheprovider ;;
