@@ -76,10 +76,11 @@ HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)  # <= 128: per-pix
 # multiprocessors: every gathered value crosses L2 about three times (Nsight Compute: 88 MB
 # of L2 traffic for 32 MB of planes at full resolution). TILE_W > 0: a block covers a tile
 # TILE_W pixels wide (a warp reads one coalesced row segment of it) and
-# BLOCK // TILE_W * TILE_ROWS rows tall, each thread TILE_ROWS pixels a column apart, so that
-# the rows a tile gathers from its own neighbours are in its multiprocessor's L1. Only the
-# step kernels (launched T times a scale) take several rows a thread, and only on grids of at
-# least ROWS_FROM pixels: a small grid has too few blocks to fill the machine as it is.
+# BLOCK // TILE_W * TILE_ROWS rows tall, each thread TILE_ROWS pixels of one column (BLOCK //
+# TILE_W rows apart), so that most rows a tile gathers are its own, in its multiprocessor's L1.
+# TILE_W must divide BLOCK. Only the step kernels (launched T times a scale) take several rows
+# a thread, and only on grids of at least ROWS_FROM pixels: a small grid has too few blocks to
+# fill the machine as it is.
 TILE_W = 0
 TILE_ROWS = 1
 ROWS_FROM = 0
