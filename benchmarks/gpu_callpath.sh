@@ -45,8 +45,8 @@ for name in "$@"; do
     tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py -p no:cacheprovider ;;
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
-    levels) stage levels 300 python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
-        --variants 256x4,256x4t32r1,256x4t32r2,256x4t32r4 ;;
+    levels) stage levels "${LEVELS_LIMIT:-300}" python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
+        --variants "${LEVELS_VARIANTS:-256x4,256x4t32r1,256x4t32r2,256x4t32r4}" ;;
     # Ships the pixel order the levels stage picked (in this checkout only; commit it by hand).
     use_pick) if [ -s "$OUT/pick.txt" ] || [ -s /tmp/sspn_pick.txt ]; then
         [ -s "$OUT/pick.txt" ] && cp "$OUT/pick.txt" /tmp/sspn_pick.txt
