@@ -1,0 +1,62 @@
+"""How much of a small CPU call is the C++ kernel itself: the extension's forward entry point
+called directly (no argument checks, no dispatch, no allocation) on the host-overhead row's
+8x8 input, 1 to 16 iterations with and without confidence and sparse input, against
+``F.conv2d`` on the same input, one thread, medians of interleaved rounds.
+
+Run on any machine with the extension built: python benchmarks/cpu_kernel_call.py
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+from sspn_ops.backends.cpu.extension import native, require_extension
+
+ROUNDS, CALLS = 9, 5000
+
+
+def per_call_us(fn) -> float:
+    for _ in range(CALLS // 2):
+        fn()
+    times = []
+    for _ in range(ROUNDS):
+        t0 = time.perf_counter()
+        for _ in range(CALLS):
+            fn()
+        times.append((time.perf_counter() - t0) / CALLS * 1e6)
+    return statistics.median(times)
+
+
+def main() -> None:
+    require_extension()
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(1, 1, 8, 8, generator=g)
+    aff = torch.rand(1, 8, 8, 8, generator=g) / 8
+    conf = torch.rand(1, 1, 8, 8, generator=g)
+    sparse = torch.rand(1, 1, 8, 8, generator=g)
+    sw = (torch.rand(1, 1, 8, 8, generator=g) < 0.2).float()
+    out = torch.empty_like(x)
+    w = torch.rand(1, 1, 3, 3, generator=g)
+
+    def kernel(T: int, extras: bool):
+        ptrs = (conf.data_ptr(), sparse.data_ptr(), sw.data_ptr()) if extras else (0, 0, 0)
+        args = (False, 1, 1, 8, 8, 8, x.data_ptr(), aff.data_ptr(), *ptrs, out.data_ptr(), 0, 3, 1, T)
+        return lambda: native.forward_ptr(*args, "current", "zeros", "after", 1)
+
+    conv = per_call_us(lambda: F.conv2d(x, w, padding=1))
+    print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, B=1 C=1 8x8")
+    print(f"F.conv2d forward: {conv:.2f} us")
+    print(f"{'iterations':>10s} {'kernel us':>10s} {'vs conv2d':>10s} {'+conf+sparse us':>16s} {'vs conv2d':>10s}")
+    for T in (1, 2, 4, 8, 16):
+        plain, extras = per_call_us(kernel(T, False)), per_call_us(kernel(T, True))
+        print(f"{T:10d} {plain:10.2f} {plain / conv:9.1f}x {extras:16.2f} {extras / conv:9.1f}x")
+
+
+if __name__ == "__main__":
+    main()
