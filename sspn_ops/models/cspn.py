@@ -25,8 +25,8 @@ from torch import Tensor, nn
 
 from ..compat.cspn import normalize_at_target, scatter_to_gather
 from ..ops.dilated import dilated_propagate
-from ..spec.contract import check_int
-from .sspn import SSPN_STRIDES, check_flag, coarse_to_fine_forward, scale_dilations, scale_heads
+from ..spec.contract import check_flag, check_int
+from .coarse_to_fine import SSPN_STRIDES, coarse_to_fine_forward, scale_dilations, scale_heads
 from .unet import UNet, head
 
 

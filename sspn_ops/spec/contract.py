@@ -46,6 +46,13 @@ def check_int(name: str, value: object, minimum: int, maximum: Optional[int] = N
         raise ValueError(f"{name} must be in [{minimum}, {maximum}], got {value}")
 
 
+def check_flag(name: str, value: object) -> bool:
+    """Raises TypeError unless ``value`` is True or False; returns it."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be True or False, got {value!r} of type {type(value).__name__}")
+    return bool(value)
+
+
 def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
     if not isinstance(value, str):
         raise TypeError(f"{name} must be one of {choices}, got {value!r} of type {type(value).__name__}")
