@@ -377,3 +377,34 @@ def test_unknown_normals_survive_png_and_resizing(tmp_path):
     small = resize_normals(back, (2, 2))
     np.testing.assert_array_equal(small[1], 0)  # cells of unknown normals stay unknown
     np.testing.assert_allclose(np.linalg.norm(small[0], axis=-1), 1, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "takes, given, names, message",
+    [
+        (
+            True,
+            False,
+            {},
+            r"^checkpoint 'm\.pt': its model takes surface normals \(trained with --normals\); none given$",
+        ),
+        (
+            False,
+            True,
+            {},
+            r"^normals given, but the model of checkpoint 'm\.pt' takes none \(trained without --normals\)$",
+        ),
+        (
+            False,
+            True,
+            dict(normals_name="--normals", checkpoint_name="--checkpoint"),
+            r"^--normals given, .* --checkpoint ",
+        ),
+    ],
+)
+def test_one_rule_for_normals_at_inference_named_as_the_caller_calls_them(takes, given, names, message):
+    from sspn_ops.training.runner import check_normals_given
+
+    check_normals_given(takes, takes, "m.pt")  # given exactly when taken: no error
+    with pytest.raises(ValueError, match=message):
+        check_normals_given(takes, given, "m.pt", **names)

@@ -330,21 +330,20 @@ def _model_runner(
     (--normals), is given to a model trained with normals, cropped to the top-left (h,w) of each
     call (the warm-up call runs on the frame's top-left corner); ValueError when the model takes
     normals and none are given, or takes none and they are."""
-    from ..training.runner import model_runner
+    from ..training.runner import check_normals_given, model_runner
 
     try:
         batched = model_runner(checkpoint, device, backend)
     except ValueError as exc:
         raise ValueError(f"--{exc}") if str(exc).startswith("device ") else exc from None
-    if batched.takes_normals and normals is None:
-        raise ValueError(
-            f"--checkpoint {checkpoint!r}: its model takes surface normals (trained with --normals); give the "
-            "frame's normal map with --normals FILE"
-        )
-    if not batched.takes_normals and normals is not None:
-        raise ValueError(
-            f"--normals given, but the model of --checkpoint {checkpoint!r} takes none (trained without --normals)"
-        )
+    check_normals_given(
+        batched.takes_normals,
+        normals is not None,
+        checkpoint,
+        normals_name="--normals",
+        checkpoint_name="--checkpoint",
+        how_to_give="give the frame's normal map with --normals FILE",
+    )
 
     def run(rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray:
         n = None if normals is None else normals[None, : rgb.shape[0], : rgb.shape[1]]

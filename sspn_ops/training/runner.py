@@ -14,6 +14,29 @@ from .options import model_takes_normals
 BatchRunner = Callable[..., np.ndarray]
 
 
+def check_normals_given(
+    takes_normals: bool,
+    given: bool,
+    checkpoint: str,
+    *,
+    normals_name: str = "normals",
+    checkpoint_name: str = "checkpoint",
+    how_to_give: str = "none given",
+) -> None:
+    """The one rule for normals at inference: given exactly when the checkpoint's model takes
+    them. Raises ValueError naming the arguments as the caller calls them (a command's flags,
+    a function's parameters)."""
+    if takes_normals and not given:
+        raise ValueError(
+            f"{checkpoint_name} {checkpoint!r}: its model takes surface normals (trained with --normals); {how_to_give}"
+        )
+    if not takes_normals and given:
+        raise ValueError(
+            f"{normals_name} given, but the model of {checkpoint_name} {checkpoint!r} takes none (trained without "
+            "--normals)"
+        )
+
+
 def model_runner(checkpoint: str, device: str, backend: Optional[str] = None) -> BatchRunner:
     """The trained model of ``checkpoint`` on ``device``, as a batched function (no gradients):
     ``run(rgb, sparse, mask, normals=None)``, rgb (B,H,W,3) uint8, sparse (B,H,W) metres, mask
@@ -33,14 +56,7 @@ def model_runner(checkpoint: str, device: str, backend: Optional[str] = None) ->
     takes_normals = model_takes_normals(model)
 
     def run(rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray, normals: Optional[np.ndarray] = None) -> np.ndarray:
-        if takes_normals and normals is None:
-            raise ValueError(
-                f"checkpoint {checkpoint!r}: its model takes surface normals (trained with --normals); none given"
-            )
-        if not takes_normals and normals is not None:
-            raise ValueError(
-                f"normals given, but checkpoint {checkpoint!r}'s model takes none (trained without --normals)"
-            )
+        check_normals_given(takes_normals, normals is not None, checkpoint)
         img = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32).transpose(0, 3, 1, 2) / 255.0).to(dev)
         sp = torch.from_numpy(np.asarray(sparse, dtype=np.float32))[:, None].to(dev)
         m = torch.from_numpy(np.asarray(mask, dtype=np.float32))[:, None].to(dev)
