@@ -47,14 +47,18 @@ for name in "$@"; do
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
     levels) stage levels "${LEVELS_LIMIT:-300}" python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
         --variants "${LEVELS_VARIANTS:-256x4,256x4t32r1,256x4t32r2,256x4t32r4}" ;;
-    # Ships the pixel order the levels stage picked (in this checkout only; commit it by hand).
-    use_pick) if [ -s "$OUT/pick.txt" ] || [ -s /tmp/sspn_pick.txt ]; then
-        [ -s "$OUT/pick.txt" ] && cp "$OUT/pick.txt" /tmp/sspn_pick.txt
-        read -r tw tr tf < /tmp/sspn_pick.txt
+    # Ships the pixel order the levels stage picked (in this checkout only; commit it by hand):
+    # this run's pick, else the one an earlier call on this machine kept in /tmp.
+    use_pick)
+      src="$OUT/pick.txt"; [ -s "$src" ] || src=/tmp/sspn_pick.txt
+      if [ -s "$src" ] && grep -qE '^[0-9]+ [0-9]+ [0-9]+$' "$src"; then
+        [ "$src" = /tmp/sspn_pick.txt ] || cp "$src" /tmp/sspn_pick.txt
+        read -r tw tr tf < "$src"
         sed -i "s/^TILE_W = .*/TILE_W = $tw/; s/^TILE_ROWS = .*/TILE_ROWS = $tr/; s/^ROWS_FROM = .*/ROWS_FROM = $tf/" \
           sspn_ops/backends/warp/dilated_kernels.py
-        grep -E "^(TILE_W|TILE_ROWS|ROWS_FROM) =" sspn_ops/backends/warp/dilated_kernels.py | tee "$OUT/use_pick.txt"
-      else echo "!! use_pick: no pick.txt (run the levels stage first)"; fi ;;
+        { echo "use_pick: from $src"; grep -E "^(TILE_W|TILE_ROWS|ROWS_FROM) =" sspn_ops/backends/warp/dilated_kernels.py; } \
+          | tee "$OUT/use_pick.txt"
+      else echo "!! use_pick: no valid pick (run the levels stage first; $src)"; fi ;;
     hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
     # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward

@@ -8,8 +8,8 @@ that the next optimisation targets the right one. Run on the GPU machine:
 
 Prints one row per kernel name: launches per run, mean and total microseconds per run. With
 --host, where an eager run's host time goes instead: the wall time of a run against its
-kernels' time, and the operators and Python-level calls by self CPU time (torch.profiler with
-CPU activity and Python stacks):
+kernels' time, how the Warp calls ran (graph replays, captures, direct launches), and the
+operators by self CPU time (torch.profiler with CPU activity):
 
     python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host
 """

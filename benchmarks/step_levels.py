@@ -28,6 +28,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 LEVELS = [(80, 120, 2), (160, 240, 3), (320, 480, 4), (640, 960, 5)]  # (H, W, dilation)
@@ -125,32 +126,32 @@ def child(variant: str, backward: bool) -> None:
     print("ROWS" + json.dumps(rows))
 
 
-def pick(table: dict) -> tuple[str, int, int, int]:
+def pick(table: dict) -> Optional[tuple[str, int, int, int]]:
     """The pixel order of the 256x4 variants with the least forward (+backward) time over the 32
-    steps: (variant, TILE_W, TILE_ROWS, ROWS_FROM), ROWS_FROM the smallest grid from which its
-    rows beat one row a thread of the same tile width at every larger scale."""
+    steps, or None without a 256x4 variant: (description, TILE_W, TILE_ROWS, ROWS_FROM).
+    Candidates: each variant alone, and for a tile width measured with one row a thread, each
+    of its several-rows variants from one scale on (ROWS_FROM that scale's pixels), one row a
+    thread below it."""
 
     def cost(row):
         return row["us_per_step"] + row.get("backward_us_per_step", 0.0)
 
-    parsed = {v: [int(g) if g else 0 for g in VARIANT.match(v.split()[-1]).groups()] for v in table if v != "compiled"}
-    shipped = {v: p for v, p in parsed.items() if p[:2] == [256, 4]}
-    best = min(shipped, key=lambda v: sum(cost(r) for r in table[v]))
-    _, _, tile_w, rows = shipped[best]
-    rows = rows or 1
-    one = next((v for v, p in shipped.items() if p[2] == tile_w and (p[3] or 1) == 1), None)
-    rows_from = 0
-    if rows > 1 and one is not None:
-        # Scales run coarse to fine; keep one row a thread below the first scale from which
-        # the best variant wins at every finer scale.
-        pairs = list(zip(table[best], table[one]))
-        for i, (r, _) in enumerate(pairs):
-            if all(cost(a) <= cost(b) for a, b in pairs[i:]):
-                rows_from = r["H"] * r["W"] if i else 0
-                break
-        else:
-            rows_from = 2**62
-    return best, tile_w, rows, rows_from
+    parsed = {v: [int(g) if g else 0 for g in VARIANT.match(v).groups()] for v in table if v != "compiled"}
+    shipped = {v: (p[2], p[3] or 1) for v, p in parsed.items() if p[:2] == [256, 4]}
+    candidates = [(sum(cost(r) for r in table[v]), v, w, n, 0) for v, (w, n) in shipped.items()]
+    for v, (w, n) in shipped.items():
+        one = next((u for u, (uw, un) in shipped.items() if uw == w and un == 1), None)
+        if w == 0 or n == 1 or one is None:
+            continue
+        for i in range(1, len(table[v])):
+            total = sum(cost(r) for r in table[one][:i]) + sum(cost(r) for r in table[v][i:])
+            first = table[v][i]
+            label = f"{one} below {first['W']}x{first['H']}, {v} from there"
+            candidates.append((total, label, w, n, first["H"] * first["W"]))
+    if not candidates:
+        return None
+    _, label, tile_w, rows, rows_from = min(candidates)
+    return label, tile_w, rows, rows_from
 
 
 def main() -> int:
@@ -207,9 +208,12 @@ def main() -> int:
         print(f"{name:14s}{cells}{sum(r['us_per_step'] for r in rows) * STEPS:15.1f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=1))
-    if any(v != "compiled" for v in table):
-        best, tile_w, rows, rows_from = pick({k[len("warp ") :] if k != "compiled" else k: v for k, v in table.items()})
-        print(f"least time a 32-step schedule: {best}: TILE_W = {tile_w}, TILE_ROWS = {rows}, ROWS_FROM = {rows_from}")
+    chosen = pick({k[len("warp ") :]: v for k, v in table.items() if k != "compiled"})
+    if chosen is None:
+        print("no 256x4 variant measured: nothing to pick")
+    else:
+        label, tile_w, rows, rows_from = chosen
+        print(f"least time a 32-step schedule: {label}: TILE_W = {tile_w}, TILE_ROWS = {rows}, ROWS_FROM = {rows_from}")
         if args.pick:
             Path(args.pick).write_text(f"{tile_w} {rows} {rows_from}\n")
     if args.backward:

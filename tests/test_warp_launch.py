@@ -77,3 +77,21 @@ def test_buffers_past_32_bit_offsets_are_refused_with_the_sizes():
         ValueError, match=r"needs a buffer of 2147483648 elements \(x \(2, 1, 3, 4\), kernel_size 3, 8 "
     ):
         check_int32(2**31, x, 8, ", kernel_size 3")
+
+
+def test_a_tile_width_that_does_not_divide_the_block_is_refused(monkeypatch, fresh_kernels):
+    monkeypatch.setattr(fresh_kernels, "TILE_W", 48)
+    with pytest.raises(ValueError, match=r"TILE_W = 48 must be 0 or divide BLOCK = 256"):
+        dilated_propagate(torch.rand(1, 1, 5, 5), torch.rand(1, 8, 5, 5) / 8, backend="warp")
+
+
+def test_launches_are_sized_for_the_order_their_kernels_were_built_for(monkeypatch, fresh_kernels):
+    """Changing the module's constants after a build (without clearing the caches) must not
+    size the built kernels' launches for another order."""
+    x, a = torch.rand(2, 1, 7, 10), torch.rand(2, 8, 7, 10) / 8
+    want = reference.dilated_propagate(x, a, iterations=3)
+    torch.testing.assert_close(dilated_propagate(x, a, iterations=3, backend="warp"), want, rtol=0, atol=1e-6)
+    monkeypatch.setattr(fresh_kernels, "TILE_W", 4)
+    monkeypatch.setattr(fresh_kernels, "TILE_ROWS", 3)
+    monkeypatch.setattr(fresh_kernels, "BLOCK", 16)
+    torch.testing.assert_close(dilated_propagate(x, a, iterations=3, backend="warp"), want, rtol=0, atol=1e-6)

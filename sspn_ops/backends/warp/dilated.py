@@ -71,13 +71,14 @@ def _forward(
     if save_states and not before:
         states[0].copy_(x)
     spare = empty_c(x) if not save_states and T > 1 else None
-    rows = ctx.module.step_rows(B, H, W)
+    order = ctx.kernels["order"]
+    rows = order.step_rows(B, H, W)
     K = affinity.shape[1]
 
     def launches(st) -> None:
         if before:
             ctx.launch("blend", dims, st, x=x, sparse=sparse, sw=sparse_weight, out=S, C=C, H=H, W=W)  # into slot 0
-        step = ctx.recorded("forward_step", ctx.module.launch_size(B, H, W, rows))
+        step = ctx.recorded("forward_step", order.launch_size(B, H, W, rows))
         step.set(
             x0=x,
             aff=affinity,
@@ -147,7 +148,8 @@ def _backward(
     first = FirstCall(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = int(sparse is not None)
-    dims = ctx.module.launch_size(B, H, W)
+    order = ctx.kernels["order"]
+    dims = order.launch_size(B, H, W)
     K = affinity.shape[1]
     # hist[t] = dL/dS_{t+1} for t < T-1; dL/dS_T is grad_out itself, read in place (one
     # (B,C,H,W) plane per call less at the peak than a copy, unless grad_out was not contiguous
@@ -159,8 +161,8 @@ def _backward(
 
     def launches(st) -> None:
         ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
-        rows = ctx.module.step_rows(B, H, W)
-        step = ctx.recorded("backward_step", ctx.module.launch_size(B, H, W, rows))
+        rows = order.step_rows(B, H, W)
+        step = ctx.recorded("backward_step", order.launch_size(B, H, W, rows))
         step.set(
             wcp=wcp,
             aff=affinity,

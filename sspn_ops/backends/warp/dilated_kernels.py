@@ -16,6 +16,7 @@ buffer of batch-major slots: slot s of batch b starts at ((s*B + b)*C)*H*W.
 # objects, and those of functions defined in kernels() refer to its local dtype.
 
 import functools
+from typing import NamedTuple
 
 import warp as wp
 
@@ -86,9 +87,36 @@ TILE_ROWS = 1
 ROWS_FROM = 0
 
 
-def step_rows(B: int, H: int, W: int) -> int:
-    """Pixels per thread of the step kernels on a (B, H, W) grid."""
-    return TILE_ROWS if TILE_W > 0 and B * H * W >= ROWS_FROM else 1
+class PixelOrder(NamedTuple):
+    """The pixel order a set of kernels was built for (the module constants at build time), so
+    that its launches are sized for those kernels even if the constants change later."""
+
+    tile_w: int
+    rows: int
+    rows_from: int
+    block: int
+
+    def step_rows(self, B: int, H: int, W: int) -> int:
+        """Pixels per thread of the step kernels on a (B, H, W) grid."""
+        return self.rows if self.tile_w > 0 and B * H * W >= self.rows_from else 1
+
+    def launch_size(self, B: int, H: int, W: int, rows: int = 1) -> int:
+        """Threads of a launch of a kernel that maps pixels with tile_pixel, `rows` per thread."""
+        if self.tile_w == 0:
+            return B * H * W
+        tall = self.block // self.tile_w * rows
+        return B * -(-W // self.tile_w) * -(-H // tall) * self.block
+
+
+def pixel_order() -> PixelOrder:
+    """The module constants as a PixelOrder, checked: a tile width that does not divide the block
+    would give some pixels two threads (and apply_confidence's in-place product twice)."""
+    if not (TILE_W == 0 or (0 < TILE_W <= BLOCK and BLOCK % TILE_W == 0)) or TILE_ROWS < 1 or ROWS_FROM < 0:
+        raise ValueError(
+            f"dilated_kernels: TILE_W = {TILE_W} must be 0 or divide BLOCK = {BLOCK}, TILE_ROWS = {TILE_ROWS} must "
+            f"be >= 1 and ROWS_FROM = {ROWS_FROM} >= 0"
+        )
+    return PixelOrder(TILE_W, TILE_ROWS if TILE_W > 0 else 1, ROWS_FROM, BLOCK)
 
 
 @wp.func
@@ -112,14 +140,6 @@ def tile_pixel(tid: int, j: int, rows: int, tile_w: int, block: int, H: int, W: 
     return b, r * W + col, r, col, r < H and col < W
 
 
-def launch_size(B: int, H: int, W: int, rows: int = 1) -> int:
-    """Threads of a launch of a kernel that maps pixels with tile_pixel, `rows` per thread."""
-    if TILE_W == 0:
-        return B * H * W
-    tall = BLOCK // TILE_W * rows
-    return B * -(-W // TILE_W) * -(-H // tall) * BLOCK
-
-
 @functools.lru_cache(maxsize=None)
 def kernels(dtype, k: int, zeros: int) -> dict:
     """The kernels for one float type, kernel size and padding, built once.
@@ -128,13 +148,15 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     variables become constants in Warp): the neighbour loop is unrolled and the border logic
     of the other padding vanishes. The other options are uniform runtime flags, which cost a
     branch that every thread takes alike; making them constants too multiplied the modules to
-    build (48 configurations) for no measurable gain on an H100.
+    build (48 configurations) for no measurable gain on an H100. ``"order"`` is the
+    PixelOrder they were built for (not a kernel): launches take their sizes from it.
     """
-    return {**forward_kernels(dtype, k, zeros), **backward_kernels(dtype, k, zeros)}
+    order = pixel_order()
+    return {**forward_kernels(dtype, k, zeros, order), **backward_kernels(dtype, k, zeros, order), "order": order}
 
 
 @functools.lru_cache(maxsize=None)
-def forward_kernels(dtype, k: int, zeros: int) -> dict:
+def forward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
     """A step of the forward (``forward_step``) and the blend before the first (``blend``)."""
     kk = k * k
     NB = kk - 1
@@ -231,7 +253,7 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
                 v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
 
-    tile_w, block = TILE_W, BLOCK
+    tile_w, block = order.tile_w, order.block
 
     @KERNEL
     def forward_step(
@@ -290,7 +312,7 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
 
 
 @functools.lru_cache(maxsize=None)
-def backward_kernels(dtype, k: int, zeros: int) -> dict:
+def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
     """The backward: the centre weights, one gather step per forward step (``backward_step``),
     the sweep over all steps that sums the parameter gradients (``accumulate``), and the
     confidence's gradient and its product into the affinity's (``confidence_grad``,
@@ -301,7 +323,7 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
     centre = kk // 2
     vecN = wp.types.vector(length=NB, dtype=dtype)
     ivecN = wp.types.vector(length=NB, dtype=wp.int32)
-    tile_w, block = TILE_W, BLOCK
+    tile_w, block = order.tile_w, order.block
 
     @KERNEL
     def centre_weight(

@@ -67,8 +67,11 @@ class Context:
         self.device = wp.device_from_torch(like.device)
         mod = importlib.import_module(f".{module}", __package__)
         self.module = mod
-        self.block = mod.BLOCK
         self.kernels = mod.kernels(self.dtype, *config)
+        # The block the kernels were built for, where they say (a cached build outlives a change
+        # of the module's constant).
+        order = self.kernels.get("order")
+        self.block = mod.BLOCK if order is None else order.block
         self.dummy = torch.zeros(1, device=like.device, dtype=like.dtype)
         self.int_dummy = torch.zeros(1, device=like.device, dtype=torch.int32)
         self.key = (str(like.dtype), str(like.device), module, config)
@@ -206,6 +209,12 @@ MAX_MISSES = 16
 # (shape key's first item, "replay" | "capture" | "direct") -> calls, over all threads (a
 # backward runs on autograd's device thread): how often the per-call graphs hit.
 _OUTCOMES: collections.Counter = collections.Counter()
+_OUTCOMES_LOCK = threading.Lock()
+
+
+def _count(kind: str, how: str) -> None:
+    with _OUTCOMES_LOCK:
+        _OUTCOMES[kind, how] += 1
 
 
 class _Graphs:
@@ -229,22 +238,22 @@ def run_chain(like: Tensor, shape_key: tuple, addresses: tuple, launches) -> Non
         # A shape's first call launches directly: it builds or loads the kernels, the recorded
         # launches and the stand-ins, none of which may happen inside a capture.
         graphs.by_shape[shape_key] = {}
-        _OUTCOMES[shape_key[0], "direct"] += 1
+        _count(shape_key[0], "direct")
         launches(stream(like))
         return
     g = cached.get(addresses)
     if g is not None:
         graphs.misses[shape_key] = 0
-        _OUTCOMES[shape_key[0], "replay"] += 1
+        _count(shape_key[0], "replay")
         g.replay()  # on torch's current stream
         return
     misses = graphs.misses.get(shape_key, 0)
     if misses >= MAX_MISSES:
-        _OUTCOMES[shape_key[0], "direct"] += 1
+        _count(shape_key[0], "direct")
         launches(stream(like))
         return
     graphs.misses[shape_key] = misses + 1
-    _OUTCOMES[shape_key[0], "capture"] += 1
+    _count(shape_key[0], "capture")
     index = like.get_device()
     side = graphs.side.get(index)
     if side is None:
@@ -284,9 +293,10 @@ def clear_graphs() -> None:
 def graph_outcomes(reset: bool = False) -> dict:
     """How CUDA calls ran, over all threads: {(kind, e.g. "forward" or "backward", "replay" |
     "capture" | "direct"): calls}; `reset` starts the count again."""
-    out = dict(_OUTCOMES)
-    if reset:
-        _OUTCOMES.clear()
+    with _OUTCOMES_LOCK:
+        out = dict(_OUTCOMES)
+        if reset:
+            _OUTCOMES.clear()
     return out
 
 
