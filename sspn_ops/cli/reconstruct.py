@@ -75,24 +75,25 @@ def run_reconstruct_command(args: argparse.Namespace) -> int:
         return 2
 
 
+def _check_existing(flag: str, value: Optional[str], *, folder: bool) -> None:
+    """A given path option names an existing folder (or file); ValueError quoting it."""
+    if value and not (Path(value).is_dir() if folder else Path(value).is_file()):
+        raise ValueError(f"{flag} {value!r} is not a {'folder' if folder else 'file'}")
+
+
 def _reconstruct(args: argparse.Namespace) -> int:
 
     if args.demo and (args.images or args.colmap):
         raise ValueError("--demo renders its own scene: give it without --images/--colmap")
     if not args.demo and not args.images:
         raise ValueError("give --images DIR (with --colmap DIR for an existing model), or --demo")
-    if args.colmap and not Path(args.colmap).is_dir():
-        raise ValueError(f"--colmap {args.colmap!r} is not a folder")
-    if args.images and not Path(args.images).is_dir():
-        raise ValueError(f"--images {args.images!r} is not a folder")
+    _check_existing("--colmap", args.colmap, folder=True)
+    _check_existing("--images", args.images, folder=True)
     if args.gt and args.reference:
         raise ValueError("give --gt or --reference, not both")
-    if args.gt and not Path(args.gt).is_file():
-        raise ValueError(f"--gt {args.gt!r} is not a file")
-    if args.reference and not Path(args.reference).is_dir():
-        raise ValueError(f"--reference {args.reference!r} is not a folder")
-    if args.checkpoint and not Path(args.checkpoint).is_file():
-        raise ValueError(f"--checkpoint {args.checkpoint!r} is not a file")
+    _check_existing("--gt", args.gt, folder=False)
+    _check_existing("--reference", args.reference, folder=True)
+    _check_existing("--checkpoint", args.checkpoint, folder=False)
     if args.checkpoint and args.methods:
         raise ValueError("--methods chooses training-free schedules; with --checkpoint the model completes the views")
     if Path(args.out).suffix.lower() != ".ply":

@@ -98,7 +98,7 @@ class PixelOrder(NamedTuple):
 
     def step_rows(self, B: int, H: int, W: int) -> int:
         """Pixels per thread of the step kernels on a (B, H, W) grid."""
-        return self.rows if self.tile_w > 0 and B * H * W >= self.rows_from else 1
+        return self.rows if B * H * W >= self.rows_from else 1  # rows is 1 in row order
 
     def launch_size(self, B: int, H: int, W: int, rows: int = 1) -> int:
         """Threads of a launch of a kernel that maps pixels with tile_pixel, `rows` per thread."""
