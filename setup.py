@@ -7,6 +7,7 @@ must run on any x86-64 (or Arm) machine.
 """
 
 import sys
+from pathlib import Path
 
 from pybind11.setup_helpers import Pybind11Extension, build_ext
 from setuptools import setup
@@ -30,6 +31,9 @@ ext = Pybind11Extension(
         "csrc/propagate/backward.cpp",
         "csrc/deformable/deformable.cpp",
     ],
+    # Headers hold the hot loops (interior.h, schedule.h): without them listed, editing one
+    # leaves an in-place build stale.
+    depends=sorted(str(p) for p in Path("csrc").rglob("*.h")),
     include_dirs=["csrc"],
     cxx_std=17,
     extra_compile_args=compile_args,

@@ -3,6 +3,7 @@
 // instruction sets in one portable build (docs/design.md, "CPU kernels").
 #pragma once
 
+#include <cstdint>
 #include <cstring>
 
 namespace sspn {
@@ -10,9 +11,22 @@ namespace sspn {
 // GCC/clang generic vectors: 64 bytes, lowered to whatever the target clone has (four SSE
 // registers by default, one AVX-512 register where available).
 template <typename T>
-struct Vec64 {
-  typedef T type __attribute__((vector_size(64)));
-  static constexpr int lanes = 64 / sizeof(T);
+struct Vec64;
+template <>
+struct Vec64<float> {
+  typedef float type __attribute__((vector_size(64)));
+  typedef int32_t index;
+  typedef int32_t mask __attribute__((vector_size(64)));  // a lane comparison's result
+  static constexpr int lanes = 16;
+  static mask iota() { return mask{0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15}; }
+};
+template <>
+struct Vec64<double> {
+  typedef double type __attribute__((vector_size(64)));
+  typedef int64_t index;
+  typedef int64_t mask __attribute__((vector_size(64)));
+  static constexpr int lanes = 8;
+  static mask iota() { return mask{0, 1, 2, 3, 4, 5, 6, 7}; }
 };
 
 template <typename V, typename T>

@@ -236,7 +236,9 @@ struct BlockArgs {
 };
 
 // Sums over all steps for columns [c0, c1) in blocks of one vector; returns the first column
-// it did not do (the tail is left to the generic path).
+// it did not do (the tail is left to the generic path). The blocks store, never add, so the
+// last one may end at c1 and overlap the one before: at small widths that replaces a scalar
+// tail as long as the rest of the row.
 template <typename T>
 inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0, int64_t c1) {
   using V = typename Vec64<T>::type;
@@ -246,8 +248,7 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
   const int NB = g.neighbours, T_ = g.iterations;
   const int64_t row0 = A.b * C * P + A.r * W;  // offset of (b, ch=0, r, 0)
   const T* swb = g.sparse ? A.buf.sparse_weight + A.b * P + A.r * W : nullptr;
-  int64_t col = c0;
-  for (; col + L <= c1; col += L) {
+  auto block = [&](int64_t col) __attribute__((always_inline)) {
     V Gv[kMaxNb], wv[kMaxNb];
     for (int i = 0; i < A.nb; ++i) {
       Gv[i] = V{};
@@ -287,6 +288,12 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
       store(A.gsr + ch * W + col, gs[ch]);
       store(A.gx0 + ch * W + col, g0[ch]);
     }
+  };
+  int64_t col = c0;
+  for (; col + L <= c1; col += L) block(col);
+  if (col < c1 && c1 - c0 >= L) {
+    block(c1 - L);
+    col = c1;
   }
   return col;
 }

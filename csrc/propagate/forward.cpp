@@ -69,6 +69,10 @@ void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int
   const T* an[kMaxNb];
   const T* qn[kMaxNb];
   const T* sn[kMaxNb];
+  // Row 0 of each usable neighbour's state row, found once per row (a ring row costs a
+  // division), and the channel stride that reaches the others.
+  const T* s0[kMaxNb];
+  const int64_t cs_stride = S.channel_stride();
   int64_t rs_of[kMaxNb];
   int dx_of[kMaxNb];
   int nb = 0;
@@ -90,13 +94,14 @@ void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int
     hi_all = std::min(hi_all, hi);
     an[nb] = a;
     qn[nb] = conf ? conf + rs * W + dx : nullptr;
+    s0[nb] = S.row(0, rs);
     rs_of[nb] = rs;
     dx_of[nb] = dx;
     ++nb;
   }
   if (hi_all < lo_all) hi_all = lo_all;
   for (int64_t ch = 0; ch < C; ++ch) {
-    for (int i = 0; i < nb; ++i) sn[i] = S.row(ch, rs_of[i]) + dx_of[i];
+    for (int i = 0; i < nb; ++i) sn[i] = s0[i] + ch * cs_stride + dx_of[i];
     interior(nb, an, conf ? qn : nullptr, sn, lo_all, hi_all, wsum, acc + ch * W, ch == 0);
   }
   // Columns near the left and right edges, where some neighbour falls outside.
@@ -112,7 +117,7 @@ void forward_row(const Geometry& g, const ForwardBuffers<T>& buf, int64_t b, int
       const int64_t cs = clamp_index(cc, W);
       const T w = an[i][col] * (q ? q[cs] : T(1));
       wsum[col] += w;
-      for (int64_t ch = 0; ch < C; ++ch) acc[ch * W + col] += w * S.row(ch, rs_of[i])[cs];
+      for (int64_t ch = 0; ch < C; ++ch) acc[ch * W + col] += w * s0[i][ch * cs_stride + cs];
     }
   };
   for (int64_t col = 0; col < lo_all; ++col) edge(col);

@@ -15,10 +15,24 @@
 
 namespace sspn {
 
+// One block of L columns from `col`, summed over the neighbours in registers.
+template <typename T, bool kConf, bool kSum, bool kAcc, typename V>
+inline __attribute__((always_inline)) void interior_block(int nb, const T* const* a, const T* const* q,
+                                                          const T* const* s, int64_t col, V& ws, V& ac) {
+  ws = V{}, ac = V{};
+  for (int n = 0; n < nb; ++n) {
+    V w = load<V>(a[n] + col);
+    if (kConf) w *= load<V>(q[n] + col);
+    if (kSum) ws += w;
+    if (kAcc) ac += w * load<V>(s[n] + col);
+  }
+}
+
 template <typename T, bool kConf, bool kSum, bool kAcc = true>
 inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a, const T* const* q,
                                                          const T* const* s, int64_t c0, int64_t c1, T* wsum, T* acc) {
   using V = typename Vec64<T>::type;
+  using M = typename Vec64<T>::mask;
   constexpr int L = Vec64<T>::lanes;
   int64_t col = c0;
   for (; col + 2 * L <= c1; col += 2 * L) {
@@ -46,6 +60,24 @@ inline __attribute__((always_inline)) void interior_impl(int nb, const T* const*
       store(acc + col, load<V>(acc + col) + ac0);
       store(acc + col + L, load<V>(acc + col + L) + ac1);
     }
+  }
+  if (col + L <= c1) {
+    V ws, ac;
+    interior_block<T, kConf, kSum, kAcc>(nb, a, q, s, col, ws, ac);
+    if (kSum) store(wsum + col, load<V>(wsum + col) + ws);
+    if (kAcc) store(acc + col, load<V>(acc + col) + ac);
+    col += L;
+  }
+  // The last columns: one block ending at c1 (it overlaps columns already done, whose lanes add
+  // zero), rather than a scalar loop that costs more than the vector work of a 64-pixel row.
+  if (col < c1 && c1 - c0 >= L) {
+    const int64_t base = c1 - L;
+    V ws, ac;
+    interior_block<T, kConf, kSum, kAcc>(nb, a, q, s, base, ws, ac);
+    const M fresh = Vec64<T>::iota() >= static_cast<typename Vec64<T>::index>(col - base);
+    if (kSum) store(wsum + base, load<V>(wsum + base) + (fresh ? ws : V{}));
+    if (kAcc) store(acc + base, load<V>(acc + base) + (fresh ? ac : V{}));
+    col = c1;
   }
   for (; col < c1; ++col) {
     T ws = 0, ac = 0;

@@ -22,12 +22,13 @@ namespace sspn {
 // Rows of one state (C channels): either a full (C,H,W) slice or a ring of `ring_rows` rows.
 template <typename T>
 struct RowSource {
-  const T* full = nullptr;  // batch slice (C,H,W), or null for the ring
-  const T* ring = nullptr;  // (ring_rows, C, W)
-  int64_t ring_rows = 0, C = 0, P = 0, W = 0;
-  const T* row(int64_t ch, int64_t r) const {
-    return full ? full + ch * P + r * W : ring + ((r % ring_rows) * C + ch) * W;
-  }
+  const T* full = nullptr;        // batch slice (C,H,W), or null for the ring
+  const T* ring = nullptr;        // (ring_rows, C, W)
+  const int32_t* slot = nullptr;  // slot[r]: the ring row that holds image row r (r % ring_rows)
+  int64_t C = 0, P = 0, W = 0;
+  const T* row(int64_t ch, int64_t r) const { return full ? full + ch * P + r * W : ring + (slot[r] * C + ch) * W; }
+  // Distance between channels of one row: row(ch, r) == row(0, r) + ch * channel_stride().
+  int64_t channel_stride() const { return full ? P : W; }
 };
 
 struct Band {
@@ -61,6 +62,10 @@ void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T*
   const int64_t ring_rows = 2 * dd + 1;
   std::vector<T>& rings = scratch<T, kRings>(static_cast<size_t>(std::max(m - 1, 0) * ring_rows * C * W));
   auto ring_of = [&](int j) { return rings.data() + j * ring_rows * C * W; };
+  // The ring row of each image row, looked up rather than divided for: a row kernel finds a
+  // dozen rows of its input, and at small widths the divisions cost as much as its arithmetic.
+  std::vector<int32_t>& slot = scratch<int32_t, kRingSlots>(static_cast<size_t>(H));
+  for (int64_t r = 0; r < H; ++r) slot[r] = static_cast<int32_t>(r % ring_rows);
   const int64_t r_first = band.r0 - (m - 1) * dd, r_last = band.r1 - 1 + (m - 1) * dd;
   for (int64_t R = r_first; R <= r_last; ++R) {
     for (int j = 0; j < m; ++j) {
@@ -69,12 +74,12 @@ void sweep_band(const Geometry& g, const Band& band, int m, int64_t dd, const T*
       const int64_t hi = std::min<int64_t>(H, band.r1 + (m - 1 - j) * dd);
       if (r < lo || r >= hi) continue;
       RowSource<T> in;
-      in.C = C, in.P = P, in.W = W, in.ring_rows = ring_rows;
+      in.C = C, in.P = P, in.W = W, in.slot = slot.data();
       if (j == 0) in.full = first;
       else in.ring = ring_of(j - 1);
       const bool own = r >= band.r0 && r < band.r1;
       if (j == m - 1) level_row(j, r, in, last + r * W, P, own);
-      else level_row(j, r, in, ring_of(j) + (r % ring_rows) * C * W, W, own);
+      else level_row(j, r, in, ring_of(j) + slot[r] * C * W, W, own);
     }
   }
 }
