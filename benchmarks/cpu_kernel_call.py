@@ -1,7 +1,8 @@
 """How much of a small CPU call is the C++ kernel itself: the extension's forward entry point
 called directly (no argument checks, no dispatch, no allocation) on the host-overhead row's
 8x8 input, 1 to 16 iterations with and without confidence and sparse input, against
-``F.conv2d`` on the same input, one thread, medians of interleaved rounds.
+``F.conv2d`` on the same input, then 8 iterations on wider images (8x32 to 64x64); one thread,
+medians of rounds.
 
 Run on any machine with the extension built: python benchmarks/cpu_kernel_call.py
 """
@@ -32,30 +33,45 @@ def per_call_us(fn) -> float:
     return statistics.median(times)
 
 
+def kernel_call(H: int, W: int, T: int, extras: bool):
+    """The extension's forward on a (1,1,H,W) input, T iterations, k=3 d=1, as a no-argument
+    callable (its tensors kept alive by the closure)."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(1, 1, H, W, generator=g)
+    aff = torch.rand(1, 8, H, W, generator=g) / 8
+    conf = torch.rand(1, 1, H, W, generator=g)
+    sparse = torch.rand(1, 1, H, W, generator=g)
+    sw = (torch.rand(1, 1, H, W, generator=g) < 0.2).float()
+    out = torch.empty_like(x)
+    ptrs = (conf.data_ptr(), sparse.data_ptr(), sw.data_ptr()) if extras else (0, 0, 0)
+    args = (False, 1, 1, H, W, 8, x.data_ptr(), aff.data_ptr(), *ptrs, out.data_ptr(), 0, 3, 1, T)
+    keep = (x, aff, conf, sparse, sw, out)
+
+    def call():
+        return native.forward_ptr(*args, "current", "zeros", "after", 1), keep
+
+    return call
+
+
 def main() -> None:
     require_extension()
     torch.set_num_threads(1)
-    g = torch.Generator().manual_seed(0)
-    x = torch.rand(1, 1, 8, 8, generator=g)
-    aff = torch.rand(1, 8, 8, 8, generator=g) / 8
-    conf = torch.rand(1, 1, 8, 8, generator=g)
-    sparse = torch.rand(1, 1, 8, 8, generator=g)
-    sw = (torch.rand(1, 1, 8, 8, generator=g) < 0.2).float()
-    out = torch.empty_like(x)
-    w = torch.rand(1, 1, 3, 3, generator=g)
-
-    def kernel(T: int, extras: bool):
-        ptrs = (conf.data_ptr(), sparse.data_ptr(), sw.data_ptr()) if extras else (0, 0, 0)
-        args = (False, 1, 1, 8, 8, 8, x.data_ptr(), aff.data_ptr(), *ptrs, out.data_ptr(), 0, 3, 1, T)
-        return lambda: native.forward_ptr(*args, "current", "zeros", "after", 1)
-
+    x = torch.rand(1, 1, 8, 8)
+    w = torch.rand(1, 1, 3, 3)
     conv = per_call_us(lambda: F.conv2d(x, w, padding=1))
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, B=1 C=1 8x8")
     print(f"F.conv2d forward: {conv:.2f} us")
     print(f"{'iterations':>10s} {'kernel us':>10s} {'vs conv2d':>10s} {'+conf+sparse us':>16s} {'vs conv2d':>10s}")
     for T in (1, 2, 4, 8, 16):
-        plain, extras = per_call_us(kernel(T, False)), per_call_us(kernel(T, True))
+        plain, extras = per_call_us(kernel_call(8, 8, T, False)), per_call_us(kernel_call(8, 8, T, True))
         print(f"{T:10d} {plain:10.2f} {plain / conv:9.1f}x {extras:16.2f} {extras / conv:9.1f}x")
+    # Wider rows: where the vector blocks (16 floats with AVX-512) and the row tails matter.
+    print(
+        "8 iterations, conf+sparse, by size (us): "
+        + ", ".join(
+            f"{H}x{W} {per_call_us(kernel_call(H, W, 8, True)):.2f}" for H, W in ((8, 8), (8, 32), (8, 64), (64, 64))
+        )
+    )
 
 
 if __name__ == "__main__":
