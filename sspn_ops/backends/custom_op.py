@@ -166,7 +166,8 @@ class BackendOps:
             grads = list(self.backward_impl(grad_out, *contiguous(tensors), states, *options, sparse_grads))
         if not sparse_grads:
             for i in SPARSE:
-                grads[i] = x.new_empty(0)
+                if grads[i].numel():  # a backend that computed them anyway (the C++ kernels)
+                    grads[i] = x.new_empty(0)
         return tuple(grads)
 
     def run(self, tensors: Sequence[Optional[Tensor]], options: tuple, path: Optional[str] = None) -> Tensor:
@@ -233,7 +234,8 @@ def register(
         grads = [x.new_empty(0) if t is None else t.new_empty(t.shape) for t in tensors]
         if not sparse_grads:
             for i in SPARSE:
-                grads[i] = x.new_empty(0)
+                if grads[i].numel():  # a backend that computed them anyway (the C++ kernels)
+                    grads[i] = x.new_empty(0)
         return tuple(grads)
 
     bwd = torch.library.custom_op(

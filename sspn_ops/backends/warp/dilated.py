@@ -112,7 +112,7 @@ def _forward(
     run_chain(
         x,
         ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject, save_states),
-        tuple(address(t) for t in (x, affinity, confidence, sparse, sparse_weight, out, S, spare)),
+        tuple(map(address, (x, affinity, confidence, sparse, sparse_weight, out, S, spare))),
         launches,
     )
     first.done()
@@ -236,8 +236,10 @@ def _backward(
             gs is not None,
         ),
         tuple(
-            address(t)
-            for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw, hist, wcp)
+            map(
+                address,
+                (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw, hist, wcp),
+            )
         ),
         launches,
     )
