@@ -68,8 +68,6 @@ def _forward(
         S = empty_c(x)
     else:
         S = x
-    if save_states and not before:
-        states[0].copy_(x)
     spare = empty_c(x) if not save_states and T > 1 else None
     order = ctx.kernels["order"]
     rows = order.step_rows(B, H, W)
@@ -78,6 +76,11 @@ def _forward(
     def launches(st) -> None:
         if before:
             ctx.launch("blend", dims, st, x=x, sparse=sparse, sw=sparse_weight, out=S, C=C, H=H, W=W)  # into slot 0
+        elif save_states:
+            # Slot 0 is x itself. A torch copy on torch's current stream, which is `st` here (and
+            # the capture stream while capturing): inside the call's graph, not one more
+            # host-side operation per eager call.
+            states[0].copy_(x)
         step = ctx.recorded("forward_step", order.launch_size(B, H, W, rows))
         step.set(
             x0=x,
