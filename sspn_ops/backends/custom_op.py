@@ -296,3 +296,9 @@ def contiguous(tensors: Sequence[Optional[Tensor]]) -> tuple:
 def address(t: Optional[Tensor]) -> int:
     """A tensor's buffer address for the kernels' raw entry points and graph keys: 0 when absent."""
     return 0 if t is None else t.data_ptr()
+
+
+def addresses(*tensors: Optional[Tensor]) -> tuple:
+    """:func:`address` of each tensor, as one tuple (a call's graph key): one comprehension,
+    not a Python call per tensor."""
+    return tuple([0 if t is None else t.data_ptr() for t in tensors])

@@ -43,7 +43,7 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
     check_int32(_largest(x, kernel_size, T), x, T, f", kernel_size {kernel_size}")  # before allocating
     states = x.new_empty((2, T, *x.shape)) if save_states else None
     ctx = context(x, KERNELS, (kernel_size,))
-    first = FirstCall(ctx)
+    first = FirstCall.start(ctx)
     st = stream(x)
     mode = _mode(sparse, inject)
     n = x.numel()
@@ -138,7 +138,7 @@ def _backward(
     gs = None if sparse is None else zeros_c(sparse)
     gsw = None if sparse_weight is None else zeros_c(sparse_weight)
     ctx = context(x, KERNELS, (kernel_size,))
-    first = FirstCall(ctx)
+    first = FirstCall.start(ctx)
     g = dict(
         aff=affinity, off=offset, ga=ga, go=go, states=states, x=x, sparse=sparse, sw=sparse_weight, gs=gs, gsw=gsw
     )

@@ -16,7 +16,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, address, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, or_empty, register
 from .launcher import IMPORT_ERROR, FirstCall, check_int32, context, first_call_seconds, run_chain
 
 KERNELS = "dilated_kernels"
@@ -56,7 +56,7 @@ def _forward(
     out = empty_c(x)
     states = x.new_empty((T, *x.shape)) if save_states else None
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
-    first = FirstCall(ctx)
+    first = FirstCall.start(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = sparse is not None
     before = has_sparse and inject == "before"
@@ -115,7 +115,7 @@ def _forward(
     run_chain(
         x,
         ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject, save_states),
-        tuple(map(address, (x, affinity, confidence, sparse, sparse_weight, out, S, spare))),
+        addresses(x, affinity, confidence, sparse, sparse_weight, out, S, spare),
         launches,
     )
     first.done()
@@ -148,7 +148,7 @@ def _backward(
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
     ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
-    first = FirstCall(ctx)
+    first = FirstCall.start(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = int(sparse is not None)
     order = ctx.kernels["order"]
@@ -238,12 +238,7 @@ def _backward(
             inject,
             gs is not None,
         ),
-        tuple(
-            map(
-                address,
-                (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw, hist, wcp),
-            )
-        ),
+        addresses(grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw, hist, wcp),
         launches,
     )
     first.done()

@@ -301,13 +301,18 @@ def graph_outcomes(reset: bool = False) -> dict:
 
 
 class FirstCall:
-    """Times a configuration's very first call (kernel build or cache load included)."""
+    """Times a configuration's very first call (kernel build or cache load included). Made by
+    :meth:`start`, which every later call answers with one shared instance that does nothing."""
 
-    def __init__(self, ctx: Context):
-        self.key = ctx.key
-        self.first = self.key not in _FIRST_CALL
-        self.t0 = time.perf_counter() if self.first else 0.0
-        self.is_cuda = ctx.is_cuda
+    def __init__(self, ctx: Optional[Context]):
+        self.first = ctx is not None
+        if ctx is not None:
+            self.key, self.is_cuda = ctx.key, ctx.is_cuda
+            self.t0 = time.perf_counter()
+
+    @staticmethod
+    def start(ctx: Context) -> "FirstCall":
+        return _LATER_CALL if ctx.key in _FIRST_CALL else FirstCall(ctx)
 
     def done(self) -> None:
         if self.first:
@@ -316,6 +321,9 @@ class FirstCall:
             if self.is_cuda and not torch.cuda.is_current_stream_capturing():
                 torch.cuda.current_stream().synchronize()
             _FIRST_CALL[self.key] = time.perf_counter() - self.t0
+
+
+_LATER_CALL = FirstCall(None)
 
 
 def first_call_seconds() -> dict:
