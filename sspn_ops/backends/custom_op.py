@@ -234,8 +234,7 @@ def register(
         grads = [x.new_empty(0) if t is None else t.new_empty(t.shape) for t in tensors]
         if not sparse_grads:
             for i in SPARSE:
-                if grads[i].numel():  # a backend that computed them anyway (the C++ kernels)
-                    grads[i] = x.new_empty(0)
+                grads[i] = x.new_empty(0)
         return tuple(grads)
 
     bwd = torch.library.custom_op(
