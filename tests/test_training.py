@@ -180,9 +180,12 @@ def test_ddp_two_processes_match_one(frames, tmp_path):
     params = [k for k in wa if "running_" not in k and "num_batches" not in k]
     diff = torch.cat([(wa[k] - wb[k]).abs().flatten() for k in params])
     # Adam divides by sqrt(v): parameters whose gradients are ~0 turn float32 rounding of the
-    # all-reduce into steps of up to lr, so bound the mean tightly and the max by 4 steps of lr.
+    # all-reduce into steps of up to lr, so bound the mean tightly. An Adam step moves a parameter
+    # by at most ~lr (|m_hat| / sqrt(v_hat) <= ~1 in its first steps), so two runs whose rounding
+    # sends such a parameter opposite ways differ by at most 2 lr a step: 8 lr over the 4 steps.
+    # (4 lr was exceeded, 4.3 lr, by a kernel change that only moved the last bits of the sums.)
     assert diff.mean().item() < 5e-5
-    assert diff.max().item() <= 4 * 1e-3 * 1.01
+    assert diff.max().item() <= 8 * 1e-3 * 1.01
 
 
 def test_ddp_averages_the_gradients_of_different_frames(frames, tmp_path):
