@@ -298,6 +298,6 @@ def address(t: Optional[Tensor]) -> int:
 
 
 def addresses(*tensors: Optional[Tensor]) -> tuple:
-    """:func:`address` of each tensor, as one tuple (a call's graph key): one comprehension,
-    not a Python call per tensor."""
+    """:func:`address` of each tensor, as one tuple (a call's graph key, or the address list of
+    a raw entry point): one comprehension, not a Python call per tensor."""
     return tuple([0 if t is None else t.data_ptr() for t in tensors])

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_deformable_call
-from ..custom_op import DEFORMABLE, address, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DEFORMABLE, addresses, empty_c, empty_like_or_none, or_empty, register
 from .extension import native, require_extension
 
 
@@ -21,8 +21,8 @@ def _forward(x, affinity, offset, sparse, sparse_weight, kernel_size, dilation, 
         C,
         H,
         W,
-        [address(t) for t in (x, affinity, offset, sparse, sparse_weight, out)]
-        + [states.data_ptr() if save_states and iterations > 0 else 0],
+        addresses(x, affinity, offset, sparse, sparse_weight, out)
+        + (states.data_ptr() if save_states and iterations > 0 else 0,),
         kernel_size,
         dilation,
         iterations,
@@ -56,7 +56,7 @@ def _backward(
         C,
         H,
         W,
-        [address(t) for t in (grad_out, x, affinity, offset, sparse, sparse_weight, states, gx, ga, go, gs, gsw)],
+        addresses(grad_out, x, affinity, offset, sparse, sparse_weight, states, gx, ga, go, gs, gsw),
         kernel_size,
         dilation,
         iterations,

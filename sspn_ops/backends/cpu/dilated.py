@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, address, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, address, addresses, empty_c, empty_like_or_none, or_empty, register
 from .extension import native, require_extension, workspace_states
 
 
@@ -85,7 +85,7 @@ def _backward(
         H,
         W,
         affinity.shape[1],
-        [address(t) for t in (grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw)],
+        addresses(grad_out, x, affinity, confidence, sparse, sparse_weight, states, gx, ga, gq, gs, gsw),
         kernel_size,
         dilation,
         iterations,
