@@ -14,6 +14,7 @@ add_library(sspn_kernels STATIC
   csrc/common/workspace.cpp
   csrc/propagate/config.cpp
   csrc/propagate/forward.cpp
+  csrc/propagate/padded_forward.cpp
   csrc/propagate/backward.cpp
   csrc/deformable/deformable.cpp)
 target_include_directories(sspn_kernels PUBLIC csrc)

@@ -28,6 +28,7 @@ ext = Pybind11Extension(
         "csrc/common/workspace.cpp",
         "csrc/propagate/config.cpp",
         "csrc/propagate/forward.cpp",
+        "csrc/propagate/padded_forward.cpp",
         "csrc/propagate/backward.cpp",
         "csrc/deformable/deformable.cpp",
     ],

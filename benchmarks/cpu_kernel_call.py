@@ -1,8 +1,9 @@
 """How much of a small CPU call is the C++ kernel itself: the extension's forward entry point
 called directly (no argument checks, no dispatch, no allocation) on the host-overhead row's
 8x8 input, 1 to 16 iterations with and without confidence and sparse input, against
-``F.conv2d`` on the same input, then 8 iterations on wider images (8x32 to 64x64); one thread,
-medians of rounds.
+``F.conv2d`` on the same input, then the two forward paths of the kernels (the row kernels and
+the padded one of small images, docs/design.md, "Small images") on square images of 8 to 128
+pixels, 1 and 8 iterations, interleaved; one thread, medians of rounds.
 
 Run on any machine with the extension built: python benchmarks/cpu_kernel_call.py
 """
@@ -16,9 +17,9 @@ import time
 import torch
 import torch.nn.functional as F
 
-from sspn_ops.backends.cpu.extension import native, require_extension
+from sspn_ops.backends.cpu.extension import native, require_extension, set_forward_path
 
-ROUNDS, CALLS = 9, 5000
+ROUNDS, CALLS = 9, 2000
 
 
 def per_call_us(fn) -> float:
@@ -65,13 +66,21 @@ def main() -> None:
     for T in (1, 2, 4, 8, 16):
         plain, extras = per_call_us(kernel_call(8, 8, T, False)), per_call_us(kernel_call(8, 8, T, True))
         print(f"{T:10d} {plain:10.2f} {plain / conv:9.1f}x {extras:16.2f} {extras / conv:9.1f}x")
-    # Wider rows: where the vector blocks (16 floats with AVX-512) and the row tails matter.
-    print(
-        "8 iterations, conf+sparse, by size (us): "
-        + ", ".join(
-            f"{H}x{W} {per_call_us(kernel_call(H, W, 8, True)):.2f}" for H, W in ((8, 8), (8, 32), (8, 64), (64, 64))
-        )
-    )
+    print("both forward paths forced, conf+sparse (us; 'auto' takes the padded one up to a 64x64 frame)")
+    print(f"{'size':>9s} {'iterations':>10s} {'rows':>9s} {'padded':>9s} {'rows/padded':>12s}")
+    try:
+        for n in (8, 16, 24, 32, 48, 64, 96, 128):
+            for T in (1, 8):
+                call = kernel_call(n, n, T, True)
+                times = {"rows": [], "padded": []}
+                for _ in range(3):  # interleaved, so that a noisy machine shifts both alike
+                    for path in times:
+                        set_forward_path(path)
+                        times[path].append(per_call_us(call))
+                rows, padded = min(times["rows"]), min(times["padded"])
+                print(f"{n:>4d}x{n:<4d} {T:10d} {rows:9.2f} {padded:9.2f} {rows / padded:11.2f}x")
+    finally:
+        set_forward_path("auto")
 
 
 if __name__ == "__main__":

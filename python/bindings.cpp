@@ -16,6 +16,7 @@
 #include "common/parallel_for.h"
 #include "common/workspace.h"
 #include "deformable/deformable.h"
+#include "propagate/padded_forward.h"
 #include "propagate/propagate.h"
 
 namespace py = pybind11;
@@ -500,6 +501,20 @@ PYBIND11_MODULE(_C, m) {
       "deformable_backward() on checked buffers given by address: grad_out, x, affinity, offset, "
       "sparse, sparse_weight, states, grad_x, grad_affinity, grad_offset, grad_sparse, "
       "grad_sparse_weight.");
+  m.def(
+      "set_forward_path",
+      [](const std::string& path) {
+        static const char* names[] = {"auto", "rows", "padded"};
+        const std::string previous = names[static_cast<int>(sspn::forward_path())];
+        for (int i = 0; i < 3; ++i)
+          if (path == names[i]) {
+            sspn::set_forward_path(static_cast<sspn::ForwardPath>(i));
+            return previous;
+          }
+        throw py::value_error("path must be 'auto', 'rows' or 'padded', got '" + path + "'");
+      },
+      "Chooses the forward the CPU kernels run ('auto': the padded one for small images; 'rows' "
+      "or 'padded' force one, for tests and benchmarks); returns the previous choice.");
   m.def("threading_backend", &sspn::threading_backend,
         "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
   m.def(

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 from dataclasses import dataclass
 
 import torch
 
+from sspn_ops.backends.cpu.extension import set_forward_path
 from sspn_ops.backends.registry import BACKENDS
 
 
@@ -198,6 +200,30 @@ def fast_backends(device_type: str = "cpu") -> list[str]:
     return [
         n for n, b in BACKENDS.items() if n != "reference" and b.unavailable_reason is None and b.runs_on(device_type)
     ]
+
+
+def path_variants(device_type: str = "cpu") -> list[str]:
+    """fast_backends, with the CPU backend once per forward path of its kernels ("cpu@rows",
+    "cpu@padded"; run them under `forward_path`), so that both are held to the reference."""
+    names = fast_backends(device_type)
+    if "cpu" in names:
+        i = names.index("cpu")
+        names[i : i + 1] = ["cpu@rows", "cpu@padded"]
+    return names
+
+
+@contextlib.contextmanager
+def forward_path(variant: str):
+    """Runs the block with the forward path a `path_variants` name asks for; yields the backend."""
+    backend, _, path = variant.partition("@")
+    if not path:
+        yield backend
+        return
+    previous = set_forward_path(path)
+    try:
+        yield backend
+    finally:
+        set_forward_path(previous)
 
 
 def bilinear_dcn(img, y, x):

@@ -2,11 +2,22 @@
 
 import pytest
 import torch
-from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, call, fast_backends, make_inputs, tensors
+from propagate_cases import (
+    EDGE_CASES,
+    FUSED_CASES,
+    OPTION_CASES,
+    call,
+    fast_backends,
+    forward_path,
+    make_inputs,
+    path_variants,
+    tensors,
+)
 
 from sspn_ops import dilated_propagate, reference
 
 BACKENDS = fast_backends("cpu")
+VARIANTS = path_variants("cpu")  # the CPU backend once per forward path
 ALL_CASES = OPTION_CASES + FUSED_CASES + EDGE_CASES
 
 
@@ -18,12 +29,13 @@ def _grads(out, inputs, seed=1):
     return torch.autograd.grad(out, ts, g, allow_unused=True)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("case", ALL_CASES, ids=lambda c: c.id)
-def test_forward_and_gradients_float64(backend, case):
+def test_forward_and_gradients_float64(variant, case):
     inputs = make_inputs(case, requires_grad=True)
     ref = call(reference.dilated_propagate, inputs, case)
-    out = call(dilated_propagate, inputs, case, backend=backend)
+    with forward_path(variant) as backend:
+        out = call(dilated_propagate, inputs, case, backend=backend)
     assert out.shape == ref.shape and out.dtype == ref.dtype
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
     for name, g_ref, g_out in zip(
@@ -34,13 +46,14 @@ def test_forward_and_gradients_float64(backend, case):
         torch.testing.assert_close(g_out, g_ref, rtol=0, atol=1e-9, msg=lambda m: f"gradient of {name}: {m}")
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("case", OPTION_CASES[::7] + FUSED_CASES, ids=lambda c: c.id)
-def test_float32_forward_within_1e5_of_float64(backend, case):
+def test_float32_forward_within_1e5_of_float64(variant, case):
     inputs64 = make_inputs(case)
     inputs32 = {k: None if v is None else v.float() for k, v in inputs64.items()}
     exact = call(reference.dilated_propagate, inputs64, case)
-    out = call(dilated_propagate, inputs32, case, backend=backend)
+    with forward_path(variant) as backend:
+        out = call(dilated_propagate, inputs32, case, backend=backend)
     assert out.dtype == torch.float32
     scale = exact.abs().max().clamp(min=1e-30)
     assert ((out.double() - exact).abs().max() / scale).item() <= 1e-5

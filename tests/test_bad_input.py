@@ -420,3 +420,13 @@ def test_kernels_entry_points_check_the_reach_themselves():
     dptrs = [x.data_ptr(), aff.data_ptr(), off.data_ptr(), 0, 0, out.data_ptr(), 0]
     with pytest.raises(ValueError, match=message):
         _C.deformable_forward_ptr(False, 1, 1, 6, 5, dptrs, 3, 2**31 - 6, 1, "before", 1)
+
+
+@pytest.mark.skipif("cpu" not in fast_backends("cpu"), reason="the C++ extension is not built")
+def test_an_unknown_forward_path_is_refused_and_the_choice_kept():
+    from sspn_ops.backends.cpu.extension import set_forward_path
+
+    with pytest.raises(ValueError, match=r"path must be 'auto', 'rows' or 'padded', got 'fast'"):
+        set_forward_path("fast")
+    assert set_forward_path("rows") == "auto"  # the refused call changed nothing
+    assert set_forward_path("auto") == "rows"

@@ -21,6 +21,7 @@
 #include "common/workspace.h"
 #include "propagate/geometry.h"
 #include "propagate/interior.h"
+#include "propagate/padded_forward.h"
 #include "propagate/schedule.h"
 #include "propagate/scratch.h"
 
@@ -165,6 +166,7 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
     std::memcpy(buf.out, buf.x, sizeof(T) * n);
     return;
   }
+  if (padded_forward_fits(cfg)) return padded_forward(cfg, buf, num_threads);
   const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
   // S_0 is x, or blend(x) with inject=before (then it needs a buffer of its own).
   std::unique_ptr<Workspace> s0;

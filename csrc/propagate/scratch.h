@@ -8,7 +8,7 @@
 
 namespace sspn {
 
-enum Slot { kRings = 0, kRow = 1, kBackwardRow = 2, kGatherRows = 3, kRingSlots = 4 };
+enum Slot { kRings = 0, kRow = 1, kBackwardRow = 2, kGatherRows = 3, kRingSlots = 4, kPadded = 5 };
 template <typename T, int slot>
 std::vector<T>& scratch(size_t n) {
   thread_local std::vector<T> buf;

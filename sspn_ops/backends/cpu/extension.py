@@ -37,6 +37,14 @@ def workspace_states(shape: tuple, like: Tensor) -> Tensor:
     return torch.from_numpy(native.empty(list(shape), _NUMPY_DTYPES[like.dtype]))
 
 
+def set_forward_path(path: str) -> str:
+    """Chooses the forward the C++ kernels run: "auto" (the default: the padded one on small
+    images, docs/design.md, "Small images"), "rows" or "padded". For tests and benchmarks that
+    compare the two; returns the previous choice."""
+    require_extension()
+    return native.set_forward_path(path)
+
+
 def release_workspace() -> None:
     """Frees the scratch memory the C++ kernels cache between calls (no-op without the extension)."""
     if native is not None:
