@@ -62,13 +62,23 @@ struct SampleTable {
     mem = std::make_unique<Workspace>(count * (4 * sizeof(int32_t) + 2 * sizeof(T)) + 64);
     frac = static_cast<T*>(mem->data());
     idx = reinterpret_cast<int32_t*>(frac + 2 * count);
+    // The window offsets once per call, not per sample: pos / k and pos % k are divisions by a
+    // runtime k, which cost more than the rest of an entry on a small image.
+    std::vector<int64_t> wy(D.kk), wx(D.kk);
+    for (int pos = 0; pos < D.kk; ++pos) {
+      wy[pos] = static_cast<int64_t>(pos / D.k - D.k / 2) * D.d;
+      wx[pos] = static_cast<int64_t>(pos % D.k - D.k / 2) * D.d;
+    }
     parallel_for(D.B * D.H, num_threads, [&](int64_t begin, int64_t end) {
       for (int64_t row = begin; row < end; ++row) {
         const int64_t b = row / D.H, r = row % D.H;
-        for (int64_t col = 0; col < D.W; ++col)
-          for (int pos = 0; pos < D.kk; ++pos) {
-            T py, px;
-            sample_position(D, offset, b, r, col, pos, py, px);
+        for (int pos = 0; pos < D.kk; ++pos) {
+          // sample_position, with the offsets' rows of this window position found once.
+          const T* oy = offset + (b * 2 * D.kk + 2 * pos) * D.P + r * D.W;
+          const T* ox = oy + D.P;
+          for (int64_t col = 0; col < D.W; ++col) {
+            T py = static_cast<T>(r + wy[pos]) + oy[col];
+            T px = static_cast<T>(col + wx[pos]) + ox[col];
             const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
             if (!(std::isfinite(py) && std::isfinite(px))) {
               nan_rows[row] = 1;  // each row is one thread's
@@ -92,6 +102,7 @@ struct SampleTable {
                     (yy >= 0 && yy < D.H && xx >= 0 && xx < D.W) ? static_cast<int32_t>(yy * D.W + xx) : -1;
               }
           }
+        }
       }
     });
   }
