@@ -36,6 +36,16 @@ inline void sample_position(const Dims& D, const T* offset, int64_t b, int64_t r
   px = static_cast<T>(col + static_cast<int64_t>(pos % D.k - D.k / 2) * D.d) + offset[o + D.P];
 }
 
+// floor(v) as an integer, for a finite v within int64's range: truncation, one less where that
+// rounded up (v negative, not whole).
+// The same value as std::floor, in fewer instructions than the sequence a baseline x86-64 build
+// emits for std::floor (no SSE4.1 rounding instruction there): ~6% of a small call.
+template <typename T>
+inline int64_t floor_index(T v) {
+  const int64_t t = static_cast<int64_t>(v);
+  return static_cast<T>(t) > v ? t - 1 : t;
+}
+
 // The sample positions do not change from step to step (the offsets are fixed), so they are
 // computed once per call: per (pixel, window position) the four corner indices within the
 // plane (-1 outside) and the fractional parts, from which the weights follow.
@@ -91,8 +101,8 @@ struct SampleTable {
             // always converts to an integer (a float beyond int64's range would not).
             py = std::min(std::max(py, T(-2)), static_cast<T>(D.H + 1));
             px = std::min(std::max(px, T(-2)), static_cast<T>(D.W + 1));
-            const T fy = std::floor(py), fx = std::floor(px);
-            const int64_t y0 = static_cast<int64_t>(fy), x0 = static_cast<int64_t>(fx);
+            const int64_t y0 = floor_index(py), x0 = floor_index(px);
+            const T fy = static_cast<T>(y0), fx = static_cast<T>(x0);
             frac[2 * e] = py - fy;
             frac[2 * e + 1] = px - fx;
             for (int a = 0; a < 2; ++a)
