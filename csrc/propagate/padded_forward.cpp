@@ -19,7 +19,7 @@ namespace {
 // Padded frames larger than this take the row kernels: past it they no longer lose to the
 // padding copies and the computed pad columns (docs/design.md, "Small images", has the sweep).
 constexpr int64_t kMaxPaddedPixels = 64 * 64;
-// The largest frame a forced padded path takes (64 MiB of float planes per plane group).
+// The largest frame a forced padded path takes: 2^24 pixels, 64 MiB a float plane.
 constexpr int64_t kMaxForcedPixels = int64_t(1) << 24;
 
 std::atomic<int> g_forward_path{static_cast<int>(ForwardPath::Auto)};
