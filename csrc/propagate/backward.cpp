@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/reach.h"
 #include "common/simd.h"
 #include "common/workspace.h"
 #include "propagate/geometry.h"
@@ -571,7 +572,7 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   }
   // The sweep: steps T-1 .. 0 in fused groups (sweep_band); level j of a group is step
   // t_hi - j, reading dL/dS_{t+1} and writing dL/dS_t, own rows also into the history.
-  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
+  const int64_t dd = window_reach(cfg.kernel_size, cfg.dilation);
   const int64_t bpi = bands_per_image(g.B, g.H, num_threads);
   const int64_t band_rows = (g.H + bpi - 1) / bpi;
   const std::vector<int> groups = plan_groups(g, dd, band_rows, T_, sizeof(T), g.K + 4 + 2 * static_cast<int>(g.C));

@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/reach.h"
 #include "common/simd.h"
 #include "common/workspace.h"
 #include "propagate/geometry.h"
@@ -167,7 +168,7 @@ void propagate_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
     return;
   }
   if (padded_forward_fits(cfg)) return padded_forward(cfg, buf, num_threads);
-  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
+  const int64_t dd = window_reach(cfg.kernel_size, cfg.dilation);
   // S_0 is x, or blend(x) with inject=before (then it needs a buffer of its own).
   std::unique_ptr<Workspace> s0;
   const T* S0 = buf.x;

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "common/parallel_for.h"
+#include "common/reach.h"
 #include "common/simd.h"
 #include "propagate/geometry.h"
 #include "propagate/scratch.h"
@@ -155,9 +156,8 @@ SSPN_MULTIVERSION void padded_step(const StepArgs<float>& s) { padded_step_dispa
 SSPN_MULTIVERSION void padded_step(const StepArgs<double>& s) { padded_step_dispatch(s); }
 
 template <typename T>
-void padded_image(const Geometry& g, const PropagateConfig& cfg, const ForwardBuffers<T>& buf, int64_t b) {
-  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
-  const Frame<T> f(g.H, g.W, dd);
+void padded_image(const Geometry& g, const Frame<T>& f, const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
+                  int64_t b) {
   const bool replicate = !g.zeros, before = g.sparse && cfg.inject == Inject::Before;
   const int64_t C = g.C, P = g.P, n_all = g.B * C * P, A = f.alloc;
   // Planes: affinity (K), confidence, x (for an initial centre), sparse (C) and its weight, and
@@ -233,7 +233,7 @@ bool padded_forward_fits(const PropagateConfig& cfg) {
   const ForwardPath path = forward_path();
   if (path == ForwardPath::Rows) return false;
   const int64_t limit = path == ForwardPath::Padded ? kMaxForcedPixels : kMaxPaddedPixels;
-  const int64_t dd = static_cast<int64_t>(cfg.dilation) * (cfg.kernel_size / 2);
+  const int64_t dd = window_reach(cfg.kernel_size, cfg.dilation);
   // The reach alone first: at the largest dilations the frame's area would overflow.
   return dd <= limit && cfg.height <= limit && cfg.width <= limit &&
          (cfg.height + 2 * dd) * (cfg.width + 2 * dd) <= limit;
@@ -242,8 +242,9 @@ bool padded_forward_fits(const PropagateConfig& cfg) {
 template <typename T>
 void padded_forward(const PropagateConfig& cfg, const ForwardBuffers<T>& buf, int num_threads) {
   const Geometry g(cfg);
+  const Frame<T> f(g.H, g.W, window_reach(cfg.kernel_size, cfg.dilation));
   parallel_for(g.B, num_threads, [&](int64_t begin, int64_t end) {
-    for (int64_t b = begin; b < end; ++b) padded_image(g, cfg, buf, b);
+    for (int64_t b = begin; b < end; ++b) padded_image(g, f, cfg, buf, b);
   });
 }
 
