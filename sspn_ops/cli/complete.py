@@ -396,7 +396,13 @@ def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
     from tqdm import tqdm
 
     from ..completion.figures import comparison_figure
-    from ..completion.sampling import fast_keypoints, sift_keypoints, sparse_from_depth, uniform_points
+    from ..completion.sampling import (
+        SIFT_CONTRAST_THRESHOLD,
+        fast_keypoints,
+        sift_keypoints_filled,
+        sparse_from_depth,
+        uniform_points,
+    )
     from ..metrics import depth_metrics, format_metrics_table, table_for_depth_scale
 
     H, W = gt.shape
@@ -406,11 +412,8 @@ def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
     # the strong SIFT keypoints there are too few, weaker ones fill up (strongest still first).
     lowered = ""
     if args.sampler == "sift":
-        for contrast in (0.04, 0.02, 0.01, 0.005):
-            points = sift_keypoints(rgb, args.points, mask=valid, contrast_threshold=contrast)
-            if len(points) >= args.points:
-                break
-        if contrast != 0.04:
+        points, contrast = sift_keypoints_filled(rgb, args.points, valid)
+        if contrast != SIFT_CONTRAST_THRESHOLD:
             lowered = f", SIFT contrast threshold lowered to {contrast:g} to find them"
     elif args.sampler == "fast":
         points = fast_keypoints(rgb, args.points, mask=valid)

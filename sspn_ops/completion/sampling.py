@@ -202,3 +202,21 @@ def _check_mask(mask: ArrayLike, shape: tuple[int, int]) -> np.ndarray:
     if m.shape != tuple(shape):
         raise ValueError(f"mask must have the image's shape {tuple(shape)}, got {m.shape}")
     return m != 0
+
+
+#: SIFT contrast thresholds tried in turn by :func:`sift_keypoints_filled`, strongest first.
+SIFT_FILL_THRESHOLDS = (0.04, 0.02, 0.01, 0.005)
+
+
+def sift_keypoints_filled(rgb: ArrayLike, max_points: int, mask: ArrayLike) -> tuple[np.ndarray, float]:
+    """SIFT keypoints inside ``mask``, lowering the contrast threshold until ``max_points`` are found.
+
+    Where the depth covers a fifth of the frame (KITTI), the strong keypoints there are too
+    few (93 of 800 on one frame); weaker ones fill up, the strongest still first. Returns the
+    (N,2) int64 (x, y) points and the threshold that found them (the last one tried if none did).
+    """
+    for contrast in SIFT_FILL_THRESHOLDS:
+        points = sift_keypoints(rgb, max_points, mask=mask, contrast_threshold=contrast)
+        if len(points) >= max_points:
+            break
+    return points, contrast
