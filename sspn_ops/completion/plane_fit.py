@@ -33,7 +33,8 @@ CHANNELS = ("1", "u", "v", "uu", "uv", "vv", "z", "uz", "vz")
 
 
 def pixel_coordinates(height: int, width: int, *, device=None) -> tuple[Tensor, Tensor, float]:
-    """(H,W) float32 u, v: pixel column and row, centred and divided by half the longer side, and that scale (pixels)."""
+    """(H,W) float32 u, v: pixel column and row, centred and divided by half the longer side;
+    and that scale, in pixels."""
     scale = max(height, width) / 2.0
     ys = (torch.arange(height, dtype=torch.float32, device=device) - (height - 1) / 2) / scale
     xs = (torch.arange(width, dtype=torch.float32, device=device) - (width - 1) / 2) / scale

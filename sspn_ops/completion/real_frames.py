@@ -34,7 +34,8 @@ class Frame:
 
 
 def open3d_nyu_depth(path: PathLike) -> np.ndarray:
-    """Open3D's ``NYU_depth.pgm``: little-endian Kinect disparity; metres = 351.3 / (1092.5 - raw), raw >= 2047 invalid."""
+    """Open3D's ``NYU_depth.pgm``: little-endian Kinect disparity; metres = 351.3 / (1092.5 - raw),
+    raw >= 2047 invalid."""
     import cv2
 
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
