@@ -1,6 +1,7 @@
 """The reconstruction's accuracy / completeness / F1 tables (docs/reconstruction.md): the rendered
 room with its known poses, the same room through pycolmap SfM on its photos, and the real
-HoloLens frames of ../shared through SfM, each next to the sparse cloud and the CSPN schedule.
+HoloLens frames of ../shared through SfM, each next to the sparse cloud, linear interpolation of
+each view's points and the CSPN schedule.
 
     python benchmarks/reconstruct_quality.py [--cases known,sfm,hololens]
 """
@@ -19,7 +20,7 @@ from sspn_ops.multiview.posed_rgbd import load_posed_rgbd, reference_cloud
 from sspn_ops.multiview.rendered_scene import rendered_scene
 
 HOLOLENS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "multiview" / "hololens_deepvideomvs_000"
-METHODS = ("ours", "sspn", "cspn")
+METHODS = ("ours", "linear", "sspn", "cspn")
 
 
 def report(title: str, rec, seconds: float) -> None:

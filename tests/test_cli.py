@@ -1,12 +1,23 @@
 """The sspn-ops command: bench on a small shape, backends, and bad arguments."""
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
 
 from sspn_ops.cli.main import main
+
+
+def _table_rows(text: str) -> dict:
+    """A metrics table's rows (columns two or more spaces apart): label -> the other cells."""
+    rows = {}
+    for line in text.splitlines():
+        cells = re.split(r"\s{2,}", line.strip())
+        if len(cells) > 3 and cells[1].replace(".", "", 1).isdigit():
+            rows[cells[0]] = cells[1:]
+    return rows
 
 
 def test_bench_prints_table_and_json(tmp_path, capsys):
@@ -137,15 +148,16 @@ def test_complete_writes_png_npy_preview_and_prints_metrics(tmp_path, capsys):
         == 0
     )
     text = capsys.readouterr().out
-    assert "wrote" in text and "REL" in text and "multigrid" in text
+    assert "wrote" in text and "REL" in text and "ours (training-free)" in text and "linear interpolation" in text
     png = cv2.imread(str(tmp_path / "dense.png"), cv2.IMREAD_UNCHANGED)
     npy = np.load(tmp_path / "dense.npy")
     assert png.dtype == np.uint16 and png.shape == depth.shape and npy.shape == depth.shape
     np.testing.assert_allclose(png / 1000.0, npy, atol=6e-4)
     preview = cv2.imread(str(tmp_path / "dense_preview.png"))
     assert preview.shape[0] == 96 and preview.shape[1] > 128  # the depth, then its colour bar
-    rel = float(text.split("multigrid")[1].split()[2])  # the NYU table: RMSE, MAE, REL, ...
-    assert rel < 0.15
+    rows = _table_rows(text)  # the NYU table: RMSE, MAE, REL, ...
+    assert float(rows["ours (training-free)"][2]) < 0.15
+    assert float(rows["CSPN schedule: 24 it, d=1"][2]) > float(rows["ours (training-free)"][2])
     # a sparse depth image with the KITTI scale, .npy output only
     sp = np.zeros_like(depth)
     sp[::9, ::9] = depth[::9, ::9]
@@ -228,14 +240,9 @@ def test_demo_default_scene(tmp_path):
         check=True,
     )
     assert "built-in synthetic room, 640x480" in result.stdout
-    lines = {line.split("  ")[0]: line.split() for line in result.stdout.splitlines()}
-    cspn = next(v for k, v in lines.items() if k.startswith("CSPN schedule"))
-    mg = next(v for k, v in lines.items() if k.startswith("multigrid"))
-    rel_cspn, rel_mg = (
-        float(cspn[7]),
-        float(mg[8]),
-    )  # "CSPN schedule: 24 it, d=1  RMSE MAE REL ..." / "multigrid: 5 levels x 20 it  RMSE MAE REL"
-    assert rel_mg < 0.1 < rel_cspn
+    rows = _table_rows(result.stdout)  # label -> RMSE, MAE, REL, ...
+    rel = {k.split(":")[0]: float(v[2]) for k, v in rows.items()}
+    assert rel["ours"] < rel["linear interpolation (Delaunay)"] and rel["ours"] < 0.1 < rel["CSPN schedule"]
     assert (tmp_path / "sspn_demo.png").stat().st_size > 10_000
     assert "wrote sspn_demo.png" in result.stdout
 

@@ -1,4 +1,8 @@
-"""complete_depth: the issue's targets on the real NYUv2 frames, any image size, backends, bad input."""
+"""complete_depth: better than linear interpolation on the shared real frames, exact on planes,
+any image size, backends, bad input."""
+
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,6 +144,12 @@ def test_level_sizes_and_affinity():
         (dict(iterations=[3, 3]), "iterations must be one int or 5 ints"),
         (dict(dilations=0), "dilations must be integers >= 1"),
         (dict(sigma=0.0), "sigma must be > 0"),
+        (dict(fit="planes"), "fit must be one of 'plane', 'mean', got 'planes'"),
+        (dict(space="log"), "space must be one of 'auto', 'inverse', 'depth', got 'log'"),
+        (dict(passes=0), "passes must be an integer >= 1, got 0"),
+        (dict(depth_tau=0.0), r"depth_tau must be a number > 0 \(a relative depth difference\), got 0.0"),
+        (dict(ridge=-1.0), "ridge must be None .* got -1.0"),
+        (dict(guide_iterations=[3]), "guide_iterations must be one int or 5 ints"),
         (dict(sparse_confidence=2.0), r"sparse_confidence must be in \(0, 1\]"),
         (dict(rgb=np.zeros((75, 101, 3), np.int32)), "uint8"),
         (dict(rgb="image.png"), "numpy array or torch tensor"),
@@ -155,3 +165,96 @@ def test_bad_input(small_scene, kwargs, message):
         args["mask"] = None
     with pytest.raises((ValueError, TypeError), match=message):
         complete_depth(args["rgb"], args["sparse"], args["mask"], **kwargs)
+
+
+@pytest.fixture(scope="module")
+def shared_cases():
+    """Every shared real frame with each input kind it is run with (docs/completion.md)."""
+    from sspn_ops.completion.protocols import INPUTS, applies, make_input
+    from sspn_ops.completion.real_frames import real_frames
+
+    shared = Path(os.environ.get("SSPN_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+    frames = real_frames(shared)
+    if not frames:
+        pytest.skip(f"no real frames under {shared}/data")
+    return [(f, k, *make_input(k, f.rgb, f.depth)) for k in INPUTS for f in frames if applies(k, f.dataset)]
+
+
+def test_default_beats_linear_interpolation_on_the_shared_frames(shared_cases):
+    """The main job's promise: lower mean REL and RMSE than linear interpolation in depth and
+    in inverse depth (the strongest baselines) for every input kind, and 10% lower REL with
+    500 SIFT or uniform points (measured: 14% and 19%; with a 64-beam scan 6%)."""
+    pytest.importorskip("scipy")
+    from sspn_ops.completion.baselines import linear_depth, linear_inverse_depth
+    from sspn_ops.completion.protocols import score
+
+    per_kind = {}
+    for f, kind, sparse, mask in shared_cases:
+        row = per_kind.setdefault(kind, {"ours": [], "linear": [], "linear 1/d": []})
+        for name, fn in (("ours", complete_depth), ("linear", linear_depth), ("linear 1/d", linear_inverse_depth)):
+            m = score(fn(f.rgb, sparse, mask), f.depth, mask)
+            row[name].append((m["rel"], m["rmse"]))
+    for kind, row in per_kind.items():
+        rel = {k: np.mean([r for r, _ in v]) for k, v in row.items()}
+        rmse = {k: np.mean([e for _, e in v]) for k, v in row.items()}
+        best = min(rel["linear"], rel["linear 1/d"])
+        assert rel["ours"] < (0.9 if kind != "beams" else 1.0) * best, (kind, rel)
+        assert rmse["ours"] < min(rmse["linear"], rmse["linear 1/d"]), (kind, rmse)
+
+
+def _plane_scene(H=48, W=64):
+    """A slanted plane (inverse depth affine in pixels, 1.5..4.5 m) seen on a textureless image,
+    and 60 uniform samples of it."""
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    depth = (1.0 / (0.25 + 0.004 * xs + 0.006 * ys)).astype(np.float32)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    from sspn_ops.completion.sampling import uniform_points
+
+    sparse, mask = sparse_from_depth(depth, uniform_points((H, W), 60, seed=3))
+    return rgb, depth, sparse, mask
+
+
+def test_plane_fit_is_exact_on_a_slanted_plane():
+    rgb, depth, sparse, mask = _plane_scene()
+    planes = depth_metrics(complete_depth(rgb, sparse, mask), depth)
+    mean = depth_metrics(complete_depth(rgb, sparse, mask, fit="mean", passes=1), depth)
+    # A weighted mean is pulled towards its samples' average on a slant; the planes are not
+    # (float32 and the ridge leave 1e-4).
+    assert planes["rel"] < 2e-3 and mean["rel"] > 20 * planes["rel"], (planes["rel"], mean["rel"])
+    # In depth, the same plane is not affine in pixels: the inverse fit is the exact one.
+    in_depth = depth_metrics(complete_depth(rgb, sparse, mask, space="depth"), depth)
+    assert in_depth["rel"] > 2 * planes["rel"]
+
+
+def test_second_pass_stops_at_a_depth_edge_the_colours_do_not_show():
+    """Two fronto-parallel surfaces (2 m and 4 m) of one colour, side by side: the first pass
+    mixes them near the boundary, the second pass's depth guide separates them."""
+    H, W = 40, 80
+    depth = np.where(np.arange(W)[None, :] < W // 2, 2.0, 4.0).repeat(H, 0).astype(np.float32)
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    pts = np.array([(x, y) for y in range(2, H, 6) for x in (5, 15, 30, 50, 65, 75)])
+    sparse, mask = sparse_from_depth(depth, pts)
+    one = depth_metrics(complete_depth(rgb, sparse, mask, passes=1), depth)
+    two = depth_metrics(complete_depth(rgb, sparse, mask, passes=2), depth)
+    assert two["rel"] < 0.7 * one["rel"], (one["rel"], two["rel"])
+
+
+def test_solve_planes_recovers_a_plane_from_summed_moments():
+    from sspn_ops.completion.plane_fit import pixel_coordinates, plane_moments, solve_planes
+
+    H, W = 9, 11
+    u, v, _ = pixel_coordinates(H, W)
+    z = 0.3 + 0.2 * u - 0.1 * v
+    valid = torch.zeros(H, W, dtype=torch.bool)
+    valid[1, 2] = valid[7, 3] = valid[4, 9] = valid[8, 8] = True
+    # every pixel sees all four samples with equal weight: their summed moments
+    state = plane_moments(z, valid, u, v).sum((2, 3), keepdim=True).expand(1, 9, H, W)
+    fitted, reached = solve_planes(state, u, v, ridge=1e-4)
+    assert reached.all()
+    torch.testing.assert_close(fitted, z, atol=1e-5, rtol=0)
+    # one sample: no slope to fit, its value everywhere (the ridge keeps the system solvable)
+    one = torch.zeros_like(valid)
+    one[4, 5] = True
+    state = plane_moments(z, one, u, v).sum((2, 3), keepdim=True).expand(1, 9, H, W)
+    fitted, _ = solve_planes(state, u, v, ridge=1e-4)
+    torch.testing.assert_close(fitted, torch.full_like(z, float(z[4, 5])), atol=1e-6, rtol=0)

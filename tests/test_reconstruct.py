@@ -34,7 +34,7 @@ def room_result(room, out_dir):
     return reconstruct(
         scene=room,
         out=out_dir / "room.ply",
-        methods=("ours", "cspn"),
+        methods=("ours", "cspn", "linear"),
         preview=out_dir / "room.png",
         device="cpu",
         progress=False,
@@ -53,6 +53,21 @@ def test_ours_beats_the_cspn_schedule_and_the_sparse_cloud(room_result):
     ours, cspn = room_result.results["ours"], room_result.results["cspn"]
     sparse = room_result.sparse_evaluation
     assert f1(ours.evaluation) > f1(cspn.evaluation) > f1(sparse)
+
+
+def test_the_linear_interpolation_row(room_result, room):
+    """Views completed by triangulating their points: a row of its own, depth only inside the
+    points' convex hull (no invented surfaces), and still far more complete than the points."""
+    from sspn_ops.completion.baselines import triangulated
+    from sspn_ops.multiview.sparse_depth import sparse_depth
+
+    linear = room_result.results["linear"].evaluation
+    assert f1(linear) > f1(room_result.sparse_evaluation)
+    assert "linear interpolation" in room_result.table()
+    sparse, mask = sparse_depth(room.views[0])
+    depth, inside = triangulated(sparse, mask)
+    assert inside.any() and not inside.all() and (depth[~inside] == 0).all() and (depth[inside] > 0).all()
+    np.testing.assert_allclose(depth[mask > 0], sparse[mask > 0], rtol=1e-6)
 
 
 def test_completion_triples_the_sparse_clouds_completeness(room_result):

@@ -42,15 +42,16 @@ def _int_list(value: str) -> list[int]:
 
 
 def _schedule_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("multigrid schedule (defaults chosen on real NYUv2 frames, docs/completion.md)")
+    g = p.add_argument_group("training-free completion (defaults chosen on the shared real frames, docs/completion.md)")
     g.add_argument(
         "--levels", type=int, default=comp.DEFAULT_LEVELS, help=f"pyramid levels (default {comp.DEFAULT_LEVELS})"
     )
     g.add_argument(
         "--iterations",
         type=_int_list,
-        default=[comp.DEFAULT_ITERATIONS],
-        help=f"iterations per level, one or one per level coarse to fine (default {comp.DEFAULT_ITERATIONS})",
+        default=None,
+        help=f"iterations per level, one or one per level coarse to fine (default {comp.DEFAULT_ITERATIONS} a "
+        f"level, {comp.DEFAULT_FINE_ITERATIONS} at the finest)",
     )
     g.add_argument(
         "--dilations",
@@ -64,6 +65,20 @@ def _schedule_options(p: argparse.ArgumentParser) -> None:
         default=comp.DEFAULT_SIGMA,
         help=f"affinity colour scale in L*a*b* units (default {comp.DEFAULT_SIGMA})",
     )
+    g.add_argument(
+        "--fit",
+        choices=comp.FITS,
+        default=comp.DEFAULT_FIT,
+        help=f"plane: a weighted local plane per pixel, exact on planes; mean: the weighted mean of the "
+        f"samples (default {comp.DEFAULT_FIT})",
+    )
+    g.add_argument(
+        "--passes",
+        type=int,
+        default=comp.DEFAULT_PASSES,
+        help=f"passes; each after the first also stops at the previous one's depth edges "
+        f"(default {comp.DEFAULT_PASSES})",
+    )
     g.add_argument("--device", default="cpu", help="torch device (default cpu)")
     g.add_argument("--backend", default=None, help="propagation backend (default: fastest for the device)")
 
@@ -72,20 +87,34 @@ def _schedule(args: argparse.Namespace) -> dict:
     one = lambda v: v[0] if len(v) == 1 else v  # noqa: E731
     return dict(
         levels=args.levels,
-        iterations=one(args.iterations),
+        iterations=None if args.iterations is None else one(args.iterations),
         dilations=one(args.dilations),
         sigma=args.sigma,
+        fit=args.fit,
+        passes=args.passes,
         backend=args.backend,
         device=args.device,
     )
+
+
+def _linear(rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The yardstick a user would try first: linear interpolation on the samples' Delaunay triangles."""
+    from ..completion.baselines import linear_depth
+
+    return linear_depth(rgb, sparse, mask)
+
+
+#: Label of the linear-interpolation row of ``demo`` and ``complete --gt``.
+LINEAR_LABEL = "linear interpolation (Delaunay)"
 
 
 def add_completion_commands(sub) -> None:
     c = sub.add_parser(
         "complete",
         help="dense depth from an image and sparse depth (no training)",
-        description="Completes sparse depth guided by the image (edge-aware affinities, multigrid "
-        "dilated propagation) and writes the dense depth and a colour-mapped preview.",
+        description="Completes sparse depth guided by the image (edge-aware affinities, local planes "
+        "fitted through multigrid dilated propagation) and writes the dense depth and a colour-mapped "
+        "preview; with --gt it also prints linear interpolation's and the CSPN schedule's metrics.",
     )
     c.add_argument("--rgb", required=True, help="image file (PNG, JPEG, ...)")
     c.add_argument(
@@ -133,9 +162,10 @@ def add_completion_commands(sub) -> None:
 
     d = sub.add_parser(
         "demo",
-        help="the main job: keypoints -> dense depth, CSPN schedule vs multigrid, figure",
+        help="the main job: keypoints -> dense depth, ours vs linear interpolation and CSPN, figure",
         description="Samples SIFT keypoints of a scene, completes their depth with CSPN's schedule (24 "
-        "iterations, dilation 1, full resolution) and with the multigrid dilated schedule, "
+        "iterations, dilation 1, full resolution), with linear interpolation on their Delaunay "
+        "triangles and with ours (local planes on a multigrid dilated schedule, two passes), "
         "prints metrics and times, and saves a figure. Without --rgb/--depth it uses a "
         "built-in synthetic room with exact depth.",
     )
@@ -285,7 +315,7 @@ def _complete(args: argparse.Namespace) -> int:
         else:
             schedule = _schedule(args)
             run = lambda r, s, m: comp.complete_depth(r, s, m, **schedule)  # noqa: E731
-            method, setup = "multigrid", "load the propagation backend and its kernels: a first call"
+            method, setup = "ours (training-free)", "load the propagation backend and its kernels: a first call"
         crop = _warm_up_crop(rgb, sparse)
         run(*crop)
         setup_seconds = time.perf_counter() - start
@@ -317,8 +347,19 @@ def _complete(args: argparse.Namespace) -> int:
     for p in written:
         print(f"wrote {p}" + (f" (16-bit, {out_scale:g} units per metre)" if p == png else ""))
     if gt is not None:
+        # What a user would compare against, on the same samples: the default's yardsticks.
+        rows, extra = {method: depth_metrics(dense, gt)}, {method: {"ms": f"{seconds * 1000:.0f}"}}
+        cspn = dict(comp.CSPN_SCHEDULE, sigma=args.sigma, backend=args.backend, device=args.device)
+        for label, fn in (
+            (LINEAR_LABEL, _linear),
+            ("CSPN schedule: 24 it, d=1", lambda r, s, m: comp.complete_depth(r, s, m, **cspn)),
+        ):
+            t0 = time.perf_counter()
+            other = fn(rgb, sparse, mask)
+            extra[label] = {"ms": f"{(time.perf_counter() - t0) * 1000:.0f}"}
+            rows[label] = depth_metrics(other, gt)
         table = table_for_depth_scale(scale, args.metrics)
-        print(format_metrics_table({method: depth_metrics(dense, gt)}, table=table))
+        print(format_metrics_table(rows, extra=extra, table=table))
     return 0
 
 
@@ -423,12 +464,16 @@ def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
     sparse, mask = sparse_from_depth(gt, points)
     if not mask.any():
         raise ValueError(f"the {args.sampler} detector found no point where --depth is valid")
-    multigrid = _schedule(args)
-    device = multigrid.pop("device")
+    ours = _schedule(args)
+    device = ours.pop("device")
     cspn = dict(comp.CSPN_SCHEDULE, sigma=args.sigma, backend=args.backend)
-    its = multigrid["iterations"]
-    label_mg = f"multigrid: {args.levels} levels x {its if isinstance(its, int) else its} it"
-    methods = [("CSPN schedule: 24 it, d=1", cspn), (label_mg, multigrid)]
+    fit = "local planes" if args.fit == "plane" else "weighted mean"
+    label_ours = f"ours: {fit}, {args.levels} levels, {args.passes} pass{'es' * (args.passes > 1)}"
+    methods = [
+        ("CSPN schedule: 24 it, d=1", lambda r, s, m: comp.complete_depth(r, s, m, device=device, **cspn)),
+        (LINEAR_LABEL, _linear),
+        (label_ours, lambda r, s, m: comp.complete_depth(r, s, m, device=device, **ours)),
+    ]
     print(
         f"{scene}, {W}x{H}: {int(mask.sum())} {args.sampler} points (of {args.points} asked) where the depth is "
         f"valid ({valid.mean():.0%} of the pixels{lowered}; {sample_ms:.0f} ms to detect); "
@@ -438,11 +483,11 @@ def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
     bar = tqdm(
         total=len(methods) * (args.repeat + 1), desc="completing", disable=args.quiet, leave=False, file=sys.stderr
     )
-    for label, cfg in methods:
+    for label, run in methods:
         runs = []
         for i in range(args.repeat + 1):  # the first run warms up (allocations, backend choice)
             t0 = time.perf_counter()
-            dense = comp.complete_depth(rgb, sparse, mask, device=device, **cfg)
+            dense = run(rgb, sparse, mask)
             if i:
                 runs.append(time.perf_counter() - t0)
             bar.update(1)

@@ -9,7 +9,7 @@ from typing import Optional
 
 from ..bench.arguments import csv_choices, int_at_least, positive_float
 
-METHODS = ("ours", "sspn", "cspn")
+METHODS = ("ours", "sspn", "cspn", "linear")
 
 
 def add_reconstruct_command(sub: argparse._SubParsersAction) -> None:
@@ -37,7 +37,8 @@ def add_reconstruct_command(sub: argparse._SubParsersAction) -> None:
         "--methods",
         type=csv_choices(METHODS, "method"),
         default=None,
-        help="completion schedules, comma-separated from ours, sspn, cspn (default: ours; with ground truth ours,cspn)",
+        help="completion methods, comma-separated from ours, sspn, cspn, linear (default: ours; with ground "
+        "truth ours,linear,cspn)",
     )
     r.add_argument("--checkpoint", help="a trained sspn-ops model instead of the training-free completion")
     r.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
@@ -116,7 +117,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     elif args.gt:
         gt = args.gt
     evaluated = gt is not None or args.demo
-    methods = args.methods or (["ours", "cspn"] if evaluated else ["ours"])
+    methods = args.methods or (["ours", "linear", "cspn"] if evaluated else ["ours"])
     out = Path(args.out)
     preview = Path(args.preview) if args.preview else out.with_suffix(".png")
     import os

@@ -107,6 +107,31 @@ def _nearest_values(points: np.ndarray, values: np.ndarray, queries: np.ndarray)
     return values[idx]
 
 
+def triangulated(sparse: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise-linear depth on the samples' Delaunay triangles, and where it is defined.
+
+    sparse (H,W) metres; mask (H,W) -> ``(depth, inside)``: (H,W) float32 metres, 0 outside the
+    samples' convex hull, and (H,W) bool, the hull. Reconstruction uses it to complete views
+    without inventing depth where no triangle reaches (as its propagation leaves unreached
+    pixels empty).
+    """
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import Delaunay, QhullError
+
+    sparse = np.asarray(sparse)
+    d, m = _validate(np.zeros((*sparse.shape, 3), np.uint8), sparse, mask)
+    out = np.full(d.size, np.nan)
+    try:
+        out = LinearNDInterpolator(Delaunay(_sample_points(m)), d[m], fill_value=np.nan)(_pixel_grid(m.shape))
+    except QhullError:
+        pass  # fewer than 3 samples, or all on one line: no triangle
+    out = out.reshape(m.shape)
+    inside = np.isfinite(out)
+    inside |= m
+    depth = np.where(m, d, np.where(inside, out, 0.0))
+    return depth.astype(np.float32), inside
+
+
 def _piecewise_linear(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(H,W) float64: ``values`` (one per sample, in np.nonzero order) interpolated linearly on
     the samples' Delaunay triangles, nearest sample outside their convex hull."""

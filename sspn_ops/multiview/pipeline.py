@@ -222,7 +222,8 @@ def reconstruct(
         reference_poses: view name -> (4,4) camera-to-world in the ground truth's frame: the
             scene is first moved there by a similarity fitted to the camera centres (refined by
             ICP of the sparse points on ``gt`` when ``refine_alignment``), making it metric.
-        methods: completion schedules to run and compare ("ours", "sspn", "cspn"); with
+        methods: completion methods to run and compare ("ours", "sspn", "cspn", and "linear":
+            linear interpolation of each view's points, the yardstick); with
             ``checkpoint`` the trained model runs instead, once.
         device: "cpu", "cuda", ... (default: CUDA when available).
         long_side: views larger than this long side are shrunk to it (COLMAP and SfM input).
@@ -246,7 +247,7 @@ def reconstruct(
     names = [methods] if isinstance(methods, str) else list(methods)
     methods = ["model"] if checkpoint is not None else [check_method(m) for m in names]
     if not methods:
-        raise ValueError("methods must name at least one of 'ours', 'sspn', 'cspn'")
+        raise ValueError("methods must name at least one of 'ours', 'sspn', 'cspn', 'linear'")
     for name, path in (("out", out), ("preview", preview)):
         if path is not None and not Path(path).resolve().parent.is_dir():
             raise FileNotFoundError(f"{name}: the folder of {str(path)!r} does not exist")

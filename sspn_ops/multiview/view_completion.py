@@ -7,6 +7,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..completion.baselines import triangulated
 from ..completion.core import CSPN_SCHEDULE, SSPN_SCHEDULE, complete_depth_detailed
 from ..training.runner import BatchRunner
 from .depth_store import DepthStore
@@ -32,12 +33,22 @@ def auto_levels(shape: tuple[int, int], samples: int, iterations: int = 10) -> i
 #: Propagation schedules of the training-free completion, by method name: ours (above), the
 #: paper's SSPN schedule and CSPN's 24 full-resolution steps.
 SCHEDULES = {"ours": RECONSTRUCTION_SCHEDULE, "sspn": dict(SSPN_SCHEDULE), "cspn": dict(CSPN_SCHEDULE)}
-LABELS = {"ours": "ours", "sspn": "SSPN schedule", "cspn": "CSPN schedule", "model": "trained model"}
+#: The yardstick without propagation: linear interpolation on the Delaunay triangles of the
+#: view's points (scipy), empty outside their convex hull.
+LINEAR = "linear"
+METHODS = (*SCHEDULES, LINEAR)
+LABELS = {
+    "ours": "ours",
+    "sspn": "SSPN schedule",
+    "cspn": "CSPN schedule",
+    LINEAR: "linear interpolation",
+    "model": "trained model",
+}
 
 
 def check_method(method: str) -> str:
-    if method not in SCHEDULES:
-        raise ValueError(f"method must be one of {sorted(SCHEDULES)}, got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     return method
 
 
@@ -65,7 +76,7 @@ def complete_views(
     Returns:
         the number of sparse points used, over all the views completed.
     """
-    schedule = SCHEDULES[check_method(method)]
+    schedule = SCHEDULES.get(check_method(method))
     todo = list(range(len(views)) if indices is None else indices)
     bar = None
     if progress:
@@ -101,6 +112,12 @@ def complete_views(
             pending.append((i, sparse, mask))
             if len(pending) >= batch_size:
                 flush()
+            continue
+        if schedule is None:
+            depth, _ = triangulated(sparse, mask)
+            store[i] = depth
+            if bar is not None:
+                bar.update(1)
             continue
         kwargs = dict(schedule)
         if kwargs.get("levels") == "auto":
