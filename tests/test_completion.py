@@ -79,7 +79,16 @@ def test_any_size_numpy_and_tensor_and_backends(small_scene):
     np.testing.assert_allclose(out[mask > 0], sparse[mask > 0], rtol=1e-5)
     t = complete_depth(torch.from_numpy(rgb), torch.from_numpy(sparse), backend="reference")
     assert isinstance(t, torch.Tensor)
-    np.testing.assert_allclose(t.numpy(), out, rtol=1e-4, atol=1e-4)
+    # The plane solve subtracts nearly equal moments (E[u²] - E[u]²), which turns the backends'
+    # last-bit float32 differences into ~1e-4 relative ones; the weighted mean keeps 1e-5.
+    np.testing.assert_allclose(t.numpy(), out, rtol=1e-3, atol=0)
+    mean = dict(fit="mean", passes=1)
+    np.testing.assert_allclose(
+        complete_depth(torch.from_numpy(rgb), torch.from_numpy(sparse), backend="reference", **mean).numpy(),
+        complete_depth(rgb, sparse, mask, **mean),
+        rtol=1e-5,
+        atol=1e-5,
+    )
     detailed = complete_depth_detailed(rgb, sparse, mask, levels=1, iterations=2, dilations=1)
     assert not detailed.reached.all() and detailed.reached[mask > 0].all()
     assert np.allclose(detailed.depth[~detailed.reached], np.median(sparse[mask > 0]))
@@ -204,26 +213,29 @@ def test_default_beats_linear_interpolation_on_the_shared_frames(shared_cases):
 
 def _plane_scene(H=48, W=64):
     """A slanted plane (inverse depth affine in pixels, 1.5..4.5 m) seen on a textureless image,
-    and 60 uniform samples of it."""
+    and 30 uniform samples of it (10 pixels apart on average: sparse, so fitted in inverse depth)."""
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     depth = (1.0 / (0.25 + 0.004 * xs + 0.006 * ys)).astype(np.float32)
     rgb = np.full((H, W, 3), 128, np.uint8)
     from sspn_ops.completion.sampling import uniform_points
 
-    sparse, mask = sparse_from_depth(depth, uniform_points((H, W), 60, seed=3))
+    sparse, mask = sparse_from_depth(depth, uniform_points((H, W), 30, seed=3))
     return rgb, depth, sparse, mask
 
 
 def test_plane_fit_is_exact_on_a_slanted_plane():
     rgb, depth, sparse, mask = _plane_scene()
-    planes = depth_metrics(complete_depth(rgb, sparse, mask), depth)
-    mean = depth_metrics(complete_depth(rgb, sparse, mask, fit="mean", passes=1), depth)
-    # A weighted mean is pulled towards its samples' average on a slant; the planes are not
-    # (float32 and the ridge leave 1e-4).
-    assert planes["rel"] < 2e-3 and mean["rel"] > 20 * planes["rel"], (planes["rel"], mean["rel"])
+    lo, hi = sparse[mask > 0].min(), sparse[mask > 0].max()
+    inside = (depth >= lo) & (depth <= hi)  # the result is clamped to the samples' depth range
+    planes = depth_metrics(complete_depth(rgb, sparse, mask, ridge=0.0), depth, mask=inside)
+    mean = depth_metrics(complete_depth(rgb, sparse, mask, fit="mean", passes=1), depth, mask=inside)
+    # A weighted mean is pulled towards its samples' average on a slant; the planes are exact
+    # up to float32 rounding, and the default ridge costs little.
+    assert planes["rel"] < 1e-5 and mean["rel"] > 0.02, (planes["rel"], mean["rel"])
+    assert depth_metrics(complete_depth(rgb, sparse, mask), depth, mask=inside)["rel"] < 0.002
     # In depth, the same plane is not affine in pixels: the inverse fit is the exact one.
-    in_depth = depth_metrics(complete_depth(rgb, sparse, mask, space="depth"), depth)
-    assert in_depth["rel"] > 2 * planes["rel"]
+    in_depth = depth_metrics(complete_depth(rgb, sparse, mask, space="depth", ridge=0.0), depth, mask=inside)
+    assert in_depth["rel"] > 100 * planes["rel"]
 
 
 def test_second_pass_stops_at_a_depth_edge_the_colours_do_not_show():

@@ -71,6 +71,11 @@ DEFAULT_DEPTH_TAU = 0.025
 RIDGE_IN_SPACINGS = 0.1
 #: Below this mean sample spacing (pixels), ``space="auto"`` fits depth, above it inverse depth.
 DENSE_SPACING = 8.0
+#: A fitted plane is clamped to its samples' depth range widened by this factor (in 1/z a plane
+#: extrapolated past its horizon would go negative). Measured on the shared frames: 1.25, 1.5, 2
+#: and 4 each raised the SIFT input's mean REL and RMSE (a floor nearer than every point is rarer
+#: than a plane extrapolated wrongly), so the range is the samples' own.
+RANGE_FACTOR = 1.0
 FITS = ("plane", "mean")
 SPACES = ("auto", "inverse", "depth")
 
@@ -320,7 +325,7 @@ def complete_depth_detailed(
             reached = mass > 1e-6
             fitted = out[0, 0] / torch.where(reached, mass, torch.ones_like(mass))
         # A plane extrapolated past its samples can leave their range (in 1/z: past infinity).
-        fitted = fitted.clamp(lo, hi)
+        fitted = fitted.clamp(lo / RANGE_FACTOR, hi * RANGE_FACTOR)
         depth = torch.where(reached, 1.0 / fitted if inverse else fitted, fill)
         if p + 1 < passes:
             guide = torch.cat([lab / sigma, (torch.log(depth) / depth_tau)[None, None]], 1)
