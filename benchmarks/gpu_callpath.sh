@@ -3,6 +3,7 @@
 # stage, grouped into device calls of under 10 minutes, on a warm machine with Warp installed:
 #   bash benchmarks/gpu_callpath.sh host bench_sspn bench_cspn     # call cost, first call, eager/graph/compiled
 #   bash benchmarks/gpu_callpath.sh tests deformable train_profile # CUDA tests, NLSPN-18, training-step share
+#   bash benchmarks/gpu_callpath.sh tests completion                # CUDA tests, the training-free completion
 #   bash benchmarks/gpu_callpath.sh levels profile hostprof        # per-scale steps and pixel orders, kernels, host
 #   bash benchmarks/gpu_callpath.sh ncu ncu_nlspn                  # bandwidth of every kernel (Nsight Compute)
 # Logs under $OUT (one file per stage); each stage has its own time limit so that one slow stage
@@ -33,7 +34,7 @@ stage() {  # stage NAME SECONDS COMMAND...
   grep -v -e Warning -e warn -e "^Module" "$OUT/$name.txt" | tail -40
   [ $rc -eq 0 ] || echo "!! $name exited with $rc"
 }
-[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests deformable train_profile levels use_pick profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests completion deformable train_profile levels use_pick profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
@@ -59,6 +60,8 @@ for name in "$@"; do
         { echo "use_pick: from $src"; grep -E "^(TILE_W|TILE_ROWS|ROWS_FROM) =" sspn_ops/backends/warp/dilated_kernels.py; } \
           | tee "$OUT/use_pick.txt"
       else echo "!! use_pick: no valid pick (run the levels stage first; $src)"; fi ;;
+    # The training-free completion at 640x480: defaults, one pass, CSPN, eager and compiled reference.
+    completion) stage completion "${COMPLETION_LIMIT:-300}" python3 benchmarks/completion_speed.py --device cuda ;;
     hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;
     profile) stage profile 60 bash -c 'for m in forward forward+backward; do python3 benchmarks/profile_gpu.py --impl warp+graph --mode $m | head -14; done' ;;
     # Achieved DRAM and L2 bandwidth of every propagation kernel launch of one SSPN forward+backward

@@ -94,6 +94,18 @@ def test_any_size_numpy_and_tensor_and_backends(small_scene):
     assert np.allclose(detailed.depth[~detailed.reached], np.median(sparse[mask > 0]))
 
 
+def test_warp_backend_on_the_cpu_device_matches_the_cpu_backend():
+    from sspn_ops import available_backends
+
+    if not available_backends()["warp"].available:
+        pytest.skip("warp-lang is not installed")
+    rgb, gt = room_scene(40, 56)
+    sparse, mask = sparse_from_depth(gt, sift_keypoints(rgb, 60))
+    np.testing.assert_allclose(
+        complete_depth(rgb, sparse, mask, backend="warp"), complete_depth(rgb, sparse, mask), rtol=1e-3, atol=0
+    )
+
+
 def test_soft_sparse_confidence_blends(small_scene):
     rgb, _, sparse, mask = small_scene
     out = complete_depth(rgb, sparse, mask, sparse_confidence=0.5)

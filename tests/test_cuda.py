@@ -1,6 +1,7 @@
 """CUDA: every GPU backend against the reference on the GPU, opcheck, compile, CUDA graphs,
 streams, half precision. Skipped without a CUDA device (CI); run on the GPU machine."""
 
+import numpy as np
 import pytest
 import torch
 from propagate_cases import FUSED_CASES, OPTION_CASES, Case, call, fast_backends, make_inputs, tensors
@@ -454,3 +455,19 @@ def test_channels_last_and_transposed_inputs_on_cuda(backend):
             assert torch.equal(got, want)
             for a, b in zip(torch.autograd.grad(got, odd, layout(g)), torch.autograd.grad(want, plain, g)):
                 torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
+def test_complete_depth_on_cuda_matches_the_cpu():
+    """The training-free completion on the GPU (warp) against the CPU backend: the plane solve
+    turns last-bit float32 differences into ~1e-4 relative ones (tests/test_completion.py)."""
+    pytest.importorskip("cv2")
+    from sspn_ops.completion.core import complete_depth
+    from sspn_ops.completion.demo_scene import room_scene
+    from sspn_ops.completion.sampling import sift_keypoints, sparse_from_depth
+
+    rgb, gt = room_scene(120, 160)
+    sparse, mask = sparse_from_depth(gt, sift_keypoints(rgb, 200))
+    cpu = complete_depth(rgb, sparse, mask)
+    gpu = complete_depth(rgb, torch.from_numpy(sparse).cuda(), torch.from_numpy(mask).cuda())
+    assert gpu.is_cuda
+    np.testing.assert_allclose(gpu.cpu().numpy(), cpu, rtol=2e-3, atol=0)
