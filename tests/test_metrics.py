@@ -185,15 +185,20 @@ def test_complete_gt_prints_the_kitti_table_for_kitti_depth(real_data, tmp_path,
     assert main(argv + ["--depth-scale", "kitti"]) == 0
     out = capsys.readouterr().out
     print(out)
-    head, _, row = out.splitlines()[-3:]
+    lines = out.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("method"))
+    head, row = lines[at], lines[at + 2]  # ours first, then linear interpolation and the CSPN schedule
     assert head.split("  ")[0] == "method" and "RMSE mm" in head and "iRMSE 1/km" in head and "δ" not in head
-    rmse_mm, mae_mm, irmse, imae, rel = (float(v) for v in row.split()[1:])
+    assert row.startswith("ours (training-free)") and lines[at + 3].startswith("linear interpolation")
+    rmse_mm, mae_mm, irmse, imae, rel = (float(v) for v in row.split()[2:7])  # after "ours (training-free)"
     assert 100 < rmse_mm < 3000 and mae_mm < rmse_mm and 0.1 < irmse < 10 and imae < irmse and rel < 0.1
     # the same files with --metrics nyu: the NYU table, in metres
     assert main(argv + ["--depth-scale", "kitti", "--metrics", "nyu"]) == 0
-    head, _, row = capsys.readouterr().out.splitlines()[-3:]
+    lines = capsys.readouterr().out.splitlines()
+    at = max(i for i, line in enumerate(lines) if line.startswith("method"))  # print(out) above is captured too
+    head, row = lines[at], lines[at + 2]
     assert head.split()[1:3] == ["RMSE", "m"] and "δ1.25³ %" in head
-    assert float(row.split()[1]) == pytest.approx(rmse_mm / 1000, abs=1e-3)
+    assert float(row.split()[2]) == pytest.approx(rmse_mm / 1000, abs=1e-3)
 
 
 def test_max_depth_takes_any_real_number_but_a_bool():

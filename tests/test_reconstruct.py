@@ -93,7 +93,12 @@ def test_results_carry_timing_and_table(room_result):
 
 
 def test_clouds_and_preview_are_written(room_result, out_dir):
-    assert room_result.files == [out_dir / "room.ply", out_dir / "room_cspn.ply", out_dir / "room.png"]
+    assert room_result.files == [
+        out_dir / "room.ply",
+        out_dir / "room_cspn.ply",
+        out_dir / "room_linear.ply",
+        out_dir / "room.png",
+    ]
     cloud = read_ply(out_dir / "room.ply")
     np.testing.assert_allclose(cloud.points, room_result.results["ours"].cloud.points)
     assert cloud.normals is not None and (out_dir / "room.png").stat().st_size > 10_000
