@@ -435,7 +435,9 @@ PYBIND11_MODULE(_C, m) {
         const auto cfg = raw_config(B, C, H, W, K, conf != 0, sparse != 0, kernel_size, dilation, iterations, center,
                                     padding, inject);
         require(x, "x");
-        require(aff, "affinity");
+        // kernel_size 1 with a derived centre has no neighbour weights: a 0-channel affinity,
+        // whose (empty) buffer torch may leave at address 0, and which no kernel reads.
+        if (K > 0) require(aff, "affinity");
         require(out, "out");
         if ((sparse != 0) != (sw != 0)) throw py::value_error("sparse and sparse_weight must be given together");
         with_precision(is_double, [&](auto zero) {
@@ -454,7 +456,7 @@ PYBIND11_MODULE(_C, m) {
         const char* names[] = {"grad_out", "x",      "affinity", nullptr,        nullptr,
                                nullptr,    "states", "grad_x",   "grad_affinity"};
         for (int i = 0; i < 9; ++i)
-          if (names[i] && (i != 6 || iterations > 0)) require(p[i], names[i]);
+          if (names[i] && (i != 6 || iterations > 0) && ((i != 2 && i != 8) || K > 0)) require(p[i], names[i]);
         if (cfg.has_confidence) require(p[9], "grad_confidence");
         if (cfg.has_sparse) {
           require(p[5], "sparse_weight");

@@ -192,6 +192,12 @@ EDGE_CASES = [
     Case(kernel_size=5, dilation=2, height=2, width=2, padding="replicate", centre_given=True),
     Case(batch=0),
     Case(channels=0),
+    # kernel_size 1: no neighbours (a 0-channel affinity) or the centre weight alone (1 channel);
+    # only the state's own weight, the confidence-free centre and the sparse blend remain.
+    Case(kernel_size=1),
+    Case(kernel_size=1, centre_given=True, center="initial", inject="before"),
+    Case(kernel_size=1, confidence=False, padding="replicate", channels=2),
+    Case(kernel_size=1, centre_given=True, sparse=False, iterations=5),
 ]
 
 

@@ -34,6 +34,7 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import Tensor
 
+from ..spec import reference
 from ..spec.contract import check_like
 
 NATIVE_DTYPES = (torch.float32, torch.float64)
@@ -45,8 +46,9 @@ class OpSpec:
     """What the two ops have in common, written once per op.
 
     ``tensors`` names the five tensor inputs, ``optional`` says which may be None, ``options``
-    is the schema text of the non-tensor options in call order, and ``states_shape`` gives the
-    saved-state buffer's shape from x's shape and the options.
+    is the schema text of the non-tensor options in call order, ``states_shape`` gives the
+    saved-state buffer's shape from x's shape and the options, and ``reference`` runs the op's
+    pure-PyTorch reference on (tensors, options), differentiable by autograd.
     """
 
     name: str
@@ -54,6 +56,7 @@ class OpSpec:
     optional: tuple[bool, ...]
     options: str
     states_shape: Callable[[torch.Size, tuple], tuple]
+    reference: Callable[[tuple, tuple], Tensor]
 
     def forward_schema(self) -> str:
         ts = ", ".join(f"Tensor{'?' if o else ''} {n}" for n, o in zip(self.tensors, self.optional))
@@ -69,6 +72,26 @@ def _iterations(options: tuple) -> int:
     return options[2]  # both ops: kernel_size, dilation, iterations, ...
 
 
+def _dilated_reference(tensors: tuple, options: tuple) -> Tensor:
+    kernel_size, dilation, iterations, center, padding, inject = options
+    return reference.propagate_unchecked(
+        *tensors,
+        kernel_size=kernel_size,
+        dilation=dilation,
+        iterations=iterations,
+        center=center,
+        padding=padding,
+        inject=inject,
+    )
+
+
+def _deformable_reference(tensors: tuple, options: tuple) -> Tensor:
+    kernel_size, dilation, iterations, inject = options
+    return reference.deformable_unchecked(
+        *tensors, kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject
+    )
+
+
 DILATED = OpSpec(
     name="dilated_propagate",
     tensors=("x", "affinity", "confidence", "sparse", "sparse_weight"),
@@ -76,6 +99,7 @@ DILATED = OpSpec(
     options="int kernel_size, int dilation, int iterations, str center, str padding, str inject",
     # states[t]: the state step t reads
     states_shape=lambda shape, options: (_iterations(options), *shape),
+    reference=_dilated_reference,
 )
 
 DEFORMABLE = OpSpec(
@@ -85,6 +109,7 @@ DEFORMABLE = OpSpec(
     options="int kernel_size, int dilation, int iterations, str inject",
     # states[0][t]: the input of step t (after a before-blend), states[1][t]: its output
     states_shape=lambda shape, options: (2, _iterations(options), *shape),
+    reference=_deformable_reference,
 )
 
 SPARSE = (3, 4)  # positions of sparse and sparse_weight among the tensors
@@ -102,6 +127,24 @@ def tracing(x: Tensor) -> bool:
     )
 
 
+def differentiable_grads(
+    spec: OpSpec, grad_out: Tensor, tensors: Sequence[Optional[Tensor]], options: tuple, needs: Sequence[bool]
+) -> list[Optional[Tensor]]:
+    """The op's gradients as a differentiable function of its inputs and ``grad_out``: autograd
+    through the reference's steps with ``create_graph``. A backward that is itself differentiated
+    (``create_graph=True``: gradient penalties, Hessian-vector products, gradgradcheck) takes
+    this instead of the backend's kernel, whose result autograd cannot see into; on any backend
+    and device, at the reference's cost. Returns one gradient (or None) per tensor."""
+    wanted = [i for i, (t, need) in enumerate(zip(tensors, needs)) if need and t is not None]
+    with torch.enable_grad():
+        out = spec.reference(tuple(tensors), options)
+        grads = torch.autograd.grad(out, [tensors[i] for i in wanted], grad_out, create_graph=True, allow_unused=True)
+    result: list[Optional[Tensor]] = [None] * len(tensors)
+    for i, g in zip(wanted, grads):
+        result[i] = torch.zeros_like(tensors[i]) if g is None else g
+    return result
+
+
 class _Eager(torch.autograd.Function):
     """The eager path with autograd: the backend's own forward and backward, no dispatcher."""
 
@@ -113,10 +156,11 @@ class _Eager(torch.autograd.Function):
         return out
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         *tensors, states = ctx.saved_tensors
         needs = ctx.needs_input_grad[2:]
+        if torch.is_grad_enabled():  # create_graph=True: this backward will be differentiated
+            return (None, None, *differentiable_grads(ctx.ops.spec, grad_out, tensors, ctx.options, needs))
         sparse_grads = bool(needs[SPARSE[0]] or needs[SPARSE[1]])
         grads = ctx.ops.backward_kernel(grad_out, *tensors, states, *ctx.options, sparse_grads)
         return (None, None, *(g if need and t is not None else None for g, t, need in zip(grads, tensors, needs)))
@@ -250,6 +294,9 @@ def register(
     def autograd_backward(ctx, grad_out, _grad_states):
         *tensors, states = ctx.saved_tensors
         needs = ctx.needs_input_grad
+        if torch.is_grad_enabled():  # create_graph=True (differentiable_grads)
+            grads = differentiable_grads(spec, grad_out, tensors, ctx.options, needs[:n])
+            return (*grads, *(None for _ in range(len(ctx.options) + 1)))
         sparse_grads = bool(needs[SPARSE[0]] or needs[SPARSE[1]])
         grads = bwd(grad_out, *tensors, states, *ctx.options, sparse_grads)
         return (

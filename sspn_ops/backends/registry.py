@@ -13,10 +13,10 @@ from typing import Callable, Optional
 
 import torch
 
-from ..spec import reference
 from .cpu import deformable as deformable_cpu
 from .cpu import dilated as cpu_backend
 from .cpu.extension import IMPORT_ERROR as CPU_IMPORT_ERROR
+from .custom_op import DEFORMABLE, DILATED
 from .warp import deformable as deformable_warp
 from .warp import dilated as warp_backend
 from .warp.launcher import IMPORT_ERROR as WARP_IMPORT_ERROR
@@ -39,26 +39,6 @@ class Backend:
         return self.dilated if op == "dilated_propagate" else self.deformable
 
 
-def _reference_dilated(tensors: tuple, options: tuple) -> torch.Tensor:
-    kernel_size, dilation, iterations, center, padding, inject = options
-    return reference.propagate_unchecked(
-        *tensors,
-        kernel_size=kernel_size,
-        dilation=dilation,
-        iterations=iterations,
-        center=center,
-        padding=padding,
-        inject=inject,
-    )
-
-
-def _reference_deformable(tensors: tuple, options: tuple) -> torch.Tensor:
-    kernel_size, dilation, iterations, inject = options
-    return reference.deformable_unchecked(
-        *tensors, kernel_size=kernel_size, dilation=dilation, iterations=iterations, inject=inject
-    )
-
-
 @dataclass(frozen=True)
 class BackendStatus:
     """What ``available_backends()`` reports for one backend."""
@@ -76,7 +56,7 @@ class BackendStatus:
 # Filled once at import, so that choosing a backend under torch.compile is plain dictionary
 # reads that dynamo traces without a graph break.
 BACKENDS: dict[str, Backend] = {
-    "reference": Backend("reference", (), None, _reference_dilated, _reference_deformable),
+    "reference": Backend("reference", (), None, DILATED.reference, DEFORMABLE.reference),
     "cpu": Backend("cpu", ("cpu",), CPU_IMPORT_ERROR, cpu_backend.OPS.run, deformable_cpu.OPS.run),
     # Warp's CPU device is serial: it runs there for tests, but is never chosen for CPU tensors.
     "warp": Backend("warp", ("cuda", "cpu"), WARP_IMPORT_ERROR, warp_backend.OPS.run, deformable_warp.OPS.run),
