@@ -41,6 +41,8 @@ def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tens
             continue
         dy, dx = (p // k - k // 2) * dilation, (p % k - k // 2) * dilation
         out.append(t.index_select(2, (rows + dy).clamp(0, H - 1)).index_select(3, (cols + dx).clamp(0, W - 1)))
+    if not out:  # kernel_size 1: no neighbour
+        return t.new_zeros(B, C, 0, H, W)
     return torch.stack(out, dim=2)
 
 
