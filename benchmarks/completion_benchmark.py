@@ -102,7 +102,7 @@ def main() -> int:
         print(line, flush=True)
         lines.append(line)
 
-    say(lines[0])
+    print(lines[0], flush=True)
     w = frames[0]
     sp0, m0 = make_input("uniform", w.rgb, w.depth)
     for n in names:  # warm-up: backend loading, first-call allocations

@@ -104,6 +104,16 @@ def _linear(rgb: np.ndarray, sparse: np.ndarray, mask: np.ndarray) -> np.ndarray
     return linear_depth(rgb, sparse, mask)
 
 
+def _require_scipy(what: str) -> None:
+    """Checked before the work: the linear-interpolation row needs scipy's Delaunay."""
+    import importlib.util
+
+    if importlib.util.find_spec("scipy") is None:
+        raise ValueError(
+            f"{what} prints linear interpolation beside ours, which needs scipy: pip install 'sspn_ops[complete]'"
+        )
+
+
 #: Label of the linear-interpolation row of ``demo`` and ``complete --gt``.
 LINEAR_LABEL = "linear interpolation (Delaunay)"
 
@@ -306,6 +316,8 @@ def _complete(args: argparse.Namespace) -> int:
         check_png_range(
             float(sparse[mask > 0].max()), out_scale, what="--sparse", scale_name="--out-scale", npy_hint=npy_hint
         )
+    if gt is not None:
+        _require_scipy("--gt")
     paths = [p for p in (png, npy, preview) if p is not None]
     with AtomicOutputs({p: "--out" for p in paths}) as outputs:  # the folder is checked here, before the work
         start = time.perf_counter()
@@ -433,6 +445,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _demo_run(args, outputs, rgb, gt, valid, scene, scale) -> int:
+    _require_scipy("demo")
     import torch
     from tqdm import tqdm
 

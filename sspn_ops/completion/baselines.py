@@ -107,6 +107,19 @@ def _nearest_values(points: np.ndarray, values: np.ndarray, queries: np.ndarray)
     return values[idx]
 
 
+def _delaunay_linear(points: np.ndarray, values: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Values interpolated linearly on the points' Delaunay triangles at the queries, NaN
+    outside their convex hull (everywhere when there is no triangle)."""
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        # One triangulation; the interpolator reuses it instead of running Qhull again.
+        return LinearNDInterpolator(Delaunay(points), values, fill_value=np.nan)(queries)
+    except QhullError:  # fewer than 3 samples, or all on one line: no triangle
+        return np.full(queries.shape[0], np.nan)
+
+
 def triangulated(sparse: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Piecewise-linear depth on the samples' Delaunay triangles, and where it is defined.
 
@@ -115,19 +128,10 @@ def triangulated(sparse: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.n
     without inventing depth where no triangle reaches (as its propagation leaves unreached
     pixels empty).
     """
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import Delaunay, QhullError
-
     sparse = np.asarray(sparse)
-    d, m = _validate(np.zeros((*sparse.shape, 3), np.uint8), sparse, mask)
-    out = np.full(d.size, np.nan)
-    try:
-        out = LinearNDInterpolator(Delaunay(_sample_points(m)), d[m], fill_value=np.nan)(_pixel_grid(m.shape))
-    except QhullError:
-        pass  # fewer than 3 samples, or all on one line: no triangle
-    out = out.reshape(m.shape)
-    inside = np.isfinite(out)
-    inside |= m
+    d, m = _validate(np.zeros((*sparse.shape, 3), np.uint8), sparse, mask)  # (no image is used)
+    out = _delaunay_linear(_sample_points(m), d[m], _pixel_grid(m.shape)).reshape(m.shape)
+    inside = np.isfinite(out) | m
     depth = np.where(m, d, np.where(inside, out, 0.0))
     return depth.astype(np.float32), inside
 
@@ -135,18 +139,9 @@ def triangulated(sparse: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.n
 def _piecewise_linear(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(H,W) float64: ``values`` (one per sample, in np.nonzero order) interpolated linearly on
     the samples' Delaunay triangles, nearest sample outside their convex hull."""
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import Delaunay, QhullError
-
     points = _sample_points(mask)
     grid = _pixel_grid(mask.shape)
-    out = np.full(grid.shape[0], np.nan)
-    try:
-        # One triangulation; the interpolator reuses it instead of running Qhull again.
-        tri = Delaunay(points)
-        out = LinearNDInterpolator(tri, values, fill_value=np.nan)(grid)
-    except QhullError:
-        pass  # fewer than 3 samples, or all on one line: no triangle, so all nearest below
+    out = _delaunay_linear(points, values, grid)
     outside = ~np.isfinite(out)
     if outside.any():
         out[outside] = _nearest_values(points, values, grid[outside])

@@ -27,8 +27,8 @@ The method (docs/completion.md has the measurements behind every default):
    so any image size works), ``iterations`` per level, ``dilations`` per level; sparse input is
    pooled to each level by averaging the valid samples (:func:`sspn_ops.pool_sparse`) and
    re-injected after every step with weight ``mask · sparse_confidence``; the state is
-   upsampled bilinearly between levels. ``levels=1, iterations=24, dilations=1, fit="mean"``
-   is CSPN's full-resolution schedule (:data:`CSPN_SCHEDULE`).
+   upsampled bilinearly between levels. ``levels=1, iterations=24, dilations=1, fit="mean",
+   passes=1`` is CSPN's full-resolution schedule (:data:`CSPN_SCHEDULE`).
 
 Pixels that no sample reaches (possible with few levels) get the median sparse depth.
 """
@@ -57,8 +57,8 @@ DEFAULT_LEVELS = 5
 DEFAULT_ITERATIONS = 20
 DEFAULT_FINE_ITERATIONS = 5
 #: The passes before the last only find depth edges for the next one's affinity: half the
-#: iterations a level and 2 at the finest found them as well as the full schedule (and cost 1/4).
-DEFAULT_GUIDE_ITERATIONS = 10
+#: iterations of each coarse level and 2 at the finest (:func:`guide_iterations_for`) found them
+#: as well as the full schedule, and add about half a pass instead of a whole one.
 DEFAULT_GUIDE_FINE_ITERATIONS = 2
 DEFAULT_DILATIONS = 1
 DEFAULT_SIGMA = 3.0
@@ -190,23 +190,29 @@ def _prepare(rgb: ArrayLike, sparse: ArrayLike, mask: Optional[ArrayLike]) -> tu
 
 @dataclass
 class Completion:
-    """Result of :func:`complete_depth_detailed`: ``depth`` (H,W) metres (sparse's type and
-    device), ``reached`` (H,W) bool, where some sample arrived (the rest holds the median fill)."""
+    """Result of :func:`complete_depth_detailed`: ``depth`` (H,W) metres (a numpy array for numpy
+    ``sparse``, else a tensor on ``device``), ``reached`` (H,W) bool, where some sample arrived
+    in the last pass (the rest holds the median fill)."""
 
     depth: ArrayLike
     reached: ArrayLike
     sizes: list = field(default_factory=list)
 
 
-def default_iterations(levels: int, *, guide: bool = False) -> list[int]:
-    """The default iterations per level, coarse to fine: DEFAULT_ITERATIONS, the finest
-    DEFAULT_FINE_ITERATIONS (``guide``: of the passes before the last, DEFAULT_GUIDE_*)."""
-    coarse, fine = (
-        (DEFAULT_GUIDE_ITERATIONS, DEFAULT_GUIDE_FINE_ITERATIONS)
-        if guide
-        else (DEFAULT_ITERATIONS, DEFAULT_FINE_ITERATIONS)
-    )
-    return [coarse] if levels == 1 else [coarse] * (levels - 1) + [fine]
+def default_iterations(levels: int) -> list[int]:
+    """The default iterations per level, coarse to fine: DEFAULT_ITERATIONS a level and, where
+    there are several, DEFAULT_FINE_ITERATIONS at the finest."""
+    return [DEFAULT_ITERATIONS] if levels == 1 else [DEFAULT_ITERATIONS] * (levels - 1) + [DEFAULT_FINE_ITERATIONS]
+
+
+def guide_iterations_for(iterations: Sequence[int]) -> list[int]:
+    """The passes before the last, from the last pass's iterations per level: half of each
+    coarse level's (rounded up), and at most DEFAULT_GUIDE_FINE_ITERATIONS at the finest; the
+    defaults' [20, 20, 20, 20, 5] give [10, 10, 10, 10, 2]."""
+    its = list(iterations)
+    if len(its) == 1:
+        return [-(-its[0] // 2)]
+    return [-(-i // 2) for i in its[:-1]] + [min(its[-1], DEFAULT_GUIDE_FINE_ITERATIONS)]
 
 
 def _choice(name: str, value: object, allowed: tuple) -> str:
@@ -256,7 +262,7 @@ def complete_depth_detailed(
         raise ValueError(f"levels must be an integer >= 1, got {levels!r}")
     its = default_iterations(int(levels)) if iterations is None else _per_level("iterations", iterations, levels, 0)
     guide_its = (
-        default_iterations(int(levels), guide=True)
+        guide_iterations_for(its)
         if guide_iterations is None
         else _per_level("guide_iterations", guide_iterations, levels, 0)
     )
@@ -326,6 +332,10 @@ def complete_depth_detailed(
             fitted = out[0, 0] / torch.where(reached, mass, torch.ones_like(mass))
         # A plane extrapolated past its samples can leave their range (in 1/z: past infinity).
         fitted = fitted.clamp(lo / RANGE_FACTOR, hi * RANGE_FACTOR)
+        # Known limit: with few levels, the guide's log depth jumps where the earlier pass's reach
+        # ends (the median fill), and the next pass can stop short of that reach. Keeping the
+        # earlier pass's depth there measured worse on the shared frames with SIFT points (mean
+        # REL 0.0602 -> 0.0608), so unreached pixels take the median, as with one pass.
         depth = torch.where(reached, 1.0 / fitted if inverse else fitted, fill)
         if p + 1 < passes:
             guide = torch.cat([lab / sigma, (torch.log(depth) / depth_tau)[None, None]], 1)
@@ -368,11 +378,12 @@ def complete_depth(
         fit: "plane" (a weighted local plane per pixel, exact on planes) or "mean" (the
             weighted mean of the samples that reach it).
         space: what the plane is fitted to: "inverse" depth, "depth", or "auto" (inverse for
-            sparse input, depth where samples lie closer than DENSE_SPACING pixels on average).
+            sparse input, depth where samples lie closer than DENSE_SPACING pixels on average;
+            with ``fit="mean"`` always depth).
         passes: 1, or 2+ to re-run with the previous pass's depth edges in the affinity.
         depth_tau: the relative depth difference those edges are measured in.
-        guide_iterations: per level, of the passes before the last (default 10 a level, 2 at
-            the finest: they only find the edges).
+        guide_iterations: per level, of the passes before the last (default: half of
+            ``iterations`` a coarse level, at most 2 at the finest: they only find the edges).
         ridge: pixels; the plane fit's ridge (default: RIDGE_IN_SPACINGS mean sample spacings).
         sparse_confidence: in (0, 1], or an (H,W) map; 1 replaces the state by the sample at
             every step, less blends it (for noisy depth).

@@ -19,8 +19,8 @@ it determined and pulls it towards 0 (the weighted mean) where the samples sprea
 ``ridge`` pixels, e.g. at a sample itself, which therefore keeps its value exactly.
 
 Coordinates are centred and divided by half the longer side, so that u, v lie in [-1, 1] and
-the float32 cancellation in ``E[u²] - E[u]²`` stays below 1e-3 of the variance for samples
-spread over 2 pixels or more.
+the float32 cancellation in ``E[u²] - E[u]²`` stays below 1e-2 of the variance for samples
+spread over 2 pixels or more on images up to 1300 pixels wide.
 """
 
 from __future__ import annotations
@@ -77,9 +77,10 @@ def solve_planes(state: Tensor, u: Tensor, v: Tensor, ridge: float) -> tuple[Ten
     cuz = muz - mu * mz
     cvz = mvz - mv * mz
     det = a * d - b * b
-    # Rounding can leave the 2x2 covariance a hair from singular even with the ridge added;
-    # a determinant below a tenth of the ridge's own (λ²) is treated as no slope at all.
-    flat = det <= 0.1 * lam * lam
+    # Collinear samples leave the 2x2 covariance singular, and rounding leaves its determinant a
+    # hair above 0: one below a tenth of the ridge's own (λ²), or without a ridge below 1e-6 of
+    # a·d, is no slope at all.
+    flat = det <= 0.1 * lam * lam if lam > 0 else det <= 1e-6 * a * d
     det = torch.where(flat, torch.ones_like(det), det)
     gu = torch.where(flat, torch.zeros_like(det), (d * cuz - b * cvz) / det)
     gv = torch.where(flat, torch.zeros_like(det), (a * cvz - b * cuz) / det)

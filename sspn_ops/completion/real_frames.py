@@ -19,8 +19,9 @@ from .depth_io import read_depth, read_rgb
 
 PathLike = Union[str, Path]
 
-#: HoloLens views scored by default: every 10th of the 40 registered frames.
-HOLOLENS_VIEWS = ("00192", "00222", "00252", "00282")
+#: HoloLens views scored by default: two of the 40 registered frames, 10 frames apart (the
+#: benchmark's; its tables in docs/completion.md were measured on these).
+HOLOLENS_VIEWS = ("00192", "00222")
 
 
 @dataclass
@@ -42,7 +43,9 @@ def open3d_nyu_depth(path: PathLike) -> np.ndarray:
     if raw is None:
         raise ValueError(f"path {str(path)!r} is not a readable PGM image")
     raw = raw.byteswap().astype(np.float64)
-    return np.where(raw < 2047, 351.3 / (1092.5 - raw), 0).astype(np.float32)
+    # Raw values past 1092.5 (but below 2047) would decode to negative depth: invalid too.
+    d = np.where(raw < 2047, 351.3 / (1092.5 - raw), 0)
+    return np.where(d > 0, d, 0).astype(np.float32)
 
 
 def sun_depth(path: PathLike) -> np.ndarray:

@@ -205,7 +205,7 @@ def _check_mask(mask: ArrayLike, shape: tuple[int, int]) -> np.ndarray:
 
 
 #: SIFT contrast thresholds tried in turn by :func:`sift_keypoints_filled`, strongest first.
-SIFT_FILL_THRESHOLDS = (0.04, 0.02, 0.01, 0.005)
+SIFT_FILL_THRESHOLDS = (SIFT_CONTRAST_THRESHOLD, 0.02, 0.01, 0.005)
 
 
 def sift_keypoints_filled(rgb: ArrayLike, max_points: int, mask: ArrayLike) -> tuple[np.ndarray, float]:

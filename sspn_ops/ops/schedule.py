@@ -45,7 +45,7 @@ def pool_sparse(sparse: Tensor, weight: Tensor, size: tuple[int, int]) -> tuple[
         # Cells of equal size (the usual power-of-two scales): a reshape and a sum, with no
         # atomics, so the result is deterministic on the GPU and a few kernels cheaper.
         kh, kw = H // h, W // w
-        if kh * kw <= 64:
+        if 0 < kh * kw <= 64:  # (an empty image has no cell to pool: the reshape handles it)
             # Sum pooling (a divisor of 1) walks the rows once: 2-3x faster than the strided
             # reduction of the reshape for small cells, also without atomics.
             sums = F.avg_pool2d(stack, (kh, kw), divisor_override=1)
