@@ -91,6 +91,28 @@ def tensors(inputs: dict) -> list:
     return [v for v in inputs.values() if v is not None]
 
 
+def positional(case: Case, inputs: dict, backend: str):
+    """``(fn, args)``: dilated_propagate on `case` with `backend` as a function of the inputs that
+    are present, positionally, and those inputs (what gradcheck and gradgradcheck take)."""
+    from sspn_ops import dilated_propagate
+
+    names = [k for k, v in inputs.items() if v is not None]
+
+    def fn(*ts):
+        kw = dict(zip(names, ts))
+        return dilated_propagate(
+            kw["x"],
+            kw["affinity"],
+            confidence=kw.get("confidence"),
+            sparse=kw.get("sparse"),
+            sparse_weight=kw.get("sparse_weight"),
+            backend=backend,
+            **case.options(),
+        )
+
+    return fn, tuple(inputs[n] for n in names)
+
+
 def _option_cases() -> list[Case]:
     """Every option combination, on kernels 3/5/7 with dilations, channels and sizes varied."""
     geometry = [

@@ -4,10 +4,10 @@ reference's steps; sspn_ops/backends/custom_op.py, differentiable_grads)."""
 
 import pytest
 import torch
-from propagate_cases import Case, fast_backends, make_inputs
+from propagate_cases import Case, fast_backends, make_inputs, positional
 
 import sspn_ops.backends.custom_op as custom_op
-from sspn_ops import deformable_propagate, dilated_propagate
+from sspn_ops import deformable_propagate
 
 BACKENDS = ["reference", *fast_backends("cpu")]
 CASES = [
@@ -19,22 +19,7 @@ CASES = [
 
 
 def _dilated(case, backend):
-    inputs = make_inputs(case, requires_grad=True)
-    names = [k for k, v in inputs.items() if v is not None]
-
-    def fn(*ts):
-        kw = dict(zip(names, ts))
-        return dilated_propagate(
-            kw["x"],
-            kw["affinity"],
-            confidence=kw.get("confidence"),
-            sparse=kw.get("sparse"),
-            sparse_weight=kw.get("sparse_weight"),
-            backend=backend,
-            **case.options(),
-        )
-
-    return fn, tuple(inputs[n] for n in names)
+    return positional(case, make_inputs(case, requires_grad=True), backend)
 
 
 # Every backend and case on the eager path, and the custom-op path (what torch.compile and
@@ -90,8 +75,9 @@ def test_deformable_second_order_equals_the_reference(monkeypatch, backend, spar
 
     def hvp(name):
         fn, ins = _deformable(name, sparse)
-        v = torch.linspace(-1, 1, fn(*ins).numel(), dtype=torch.float64).reshape(fn(*ins).shape)
-        grads = torch.autograd.grad((fn(*ins) * v).sum(), ins, create_graph=True)
+        out = fn(*ins)
+        v = torch.linspace(-1, 1, out.numel(), dtype=torch.float64).reshape(out.shape)
+        grads = torch.autograd.grad((out * v).sum(), ins, create_graph=True)
         return torch.autograd.grad(sum((g * g).sum() for g in grads), ins)
 
     expected = hvp("reference")

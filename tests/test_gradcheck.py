@@ -2,9 +2,7 @@
 
 import pytest
 import torch
-from propagate_cases import Case, fast_backends, make_inputs
-
-from sspn_ops import dilated_propagate
+from propagate_cases import Case, fast_backends, make_inputs, positional
 
 CASES = [
     Case(height=5, width=4, iterations=2),
@@ -19,19 +17,5 @@ CASES = [
 @pytest.mark.parametrize("backend", fast_backends("cpu"))
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
 def test_gradcheck(backend, case):
-    inputs = make_inputs(case, requires_grad=True)
-    names = [k for k, v in inputs.items() if v is not None]
-
-    def fn(*ts):
-        kw = dict(zip(names, ts))
-        return dilated_propagate(
-            kw["x"],
-            kw["affinity"],
-            confidence=kw.get("confidence"),
-            sparse=kw.get("sparse"),
-            sparse_weight=kw.get("sparse_weight"),
-            backend=backend,
-            **case.options(),
-        )
-
-    assert torch.autograd.gradcheck(fn, tuple(inputs[n] for n in names), eps=1e-6, atol=1e-8, rtol=1e-6)
+    fn, args = positional(case, make_inputs(case, requires_grad=True), backend)
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-8, rtol=1e-6)
