@@ -39,9 +39,16 @@ HOLOLENS = SHARED / "data" / "multiview" / "hololens_deepvideomvs_000"
 
 @pytest.fixture(scope="session")
 def hololens_sfm(tmp_path_factory):
-    """pycolmap SfM on the 40 HoloLens frames, run once per session (~25 s on 2 cores) for the
-    tests that need it: (images folder, model folder, work folder, seconds)."""
+    """pycolmap SfM on the 40 HoloLens frames, run once per test run (~30 s on 2 cores) for the
+    tests that need it: (images folder, model folder, work folder, seconds).
+
+    Under pytest-xdist each worker has its own session, so the run is shared through the
+    run's common temporary folder (the parent of each worker's) under a file lock: the first
+    worker to ask runs it, a second one waits (its core then serves the SfM run) and reads it."""
+    import json
     import time
+
+    from filelock import FileLock  # a dependency of torch
 
     pytest.importorskip("pycolmap")
     images = HOLOLENS / "images"
@@ -49,7 +56,17 @@ def hololens_sfm(tmp_path_factory):
         pytest.skip(f"HoloLens sample not found at {HOLOLENS}")
     from sspn_ops.multiview.sfm import run_sfm
 
-    work = tmp_path_factory.mktemp("hololens_sfm")
-    start = time.perf_counter()
-    model = run_sfm(images, work, progress=False)
-    return images, model, work, time.perf_counter() - start
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    work, done = root / "hololens_sfm", root / "hololens_sfm.json"
+    with FileLock(str(root / "hololens_sfm.lock")):
+        if done.is_file():
+            record = json.loads(done.read_text())
+            return images, Path(record["model"]), work, record["seconds"]
+        work.mkdir(exist_ok=True)
+        start = time.perf_counter()
+        model = run_sfm(images, work, progress=False)
+        seconds = time.perf_counter() - start
+        done.write_text(json.dumps({"model": str(model), "seconds": seconds}))
+        return images, model, work, seconds

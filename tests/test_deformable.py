@@ -88,11 +88,16 @@ def test_gradients_to_x_affinity_and_offset(backend, inject, deterministic):
     # Keep samples away from integer positions, where bilinear weights are not differentiable.
     off = off + 0.25
     ts = [t.requires_grad_() for t in (x, aff, off, sparse)]
+    # The hand-written backward kernels get the full Jacobian check. The reference's gradients
+    # are torch's autograd through its sampling loop, whose forward is slow enough (~14 ms a
+    # call) that the full check's ~930 finite-difference calls took 20 s: it gets the fast mode
+    # (random projections of the same Jacobian, a few calls).
     assert torch.autograd.gradcheck(
         lambda x_, a_, o_, s_: deformable_propagate(
             x_, a_, o_, iterations=2, sparse=s_, sparse_weight=sw, inject=inject, backend=backend
         ),
         ts,
+        fast_mode=backend == "reference",
     )
 
 

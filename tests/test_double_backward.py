@@ -31,9 +31,15 @@ DILATED_RUNS = [(b, c, False) for b in BACKENDS for c in CASES] + [
 
 @pytest.mark.parametrize("backend,case,traced", DILATED_RUNS, ids=lambda v: v.id if isinstance(v, Case) else str(v))
 def test_dilated_gradgradcheck(monkeypatch, backend, case, traced):
+    # Every second derivative of the reference against finite differences (full mode, the
+    # whole Jacobian of its gradient, ~3 s a case); the fast backends' double backward runs
+    # through the reference's autograd, so for them the fast mode (random projections of the
+    # same Jacobians, ~0.1 s) checks what can differ: the wiring of their eager and custom-op
+    # paths into it.
     monkeypatch.setattr(custom_op, "tracing", lambda x: traced)
     fn, inputs = _dilated(case, backend)
-    assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+    fast = backend != "reference"
+    assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5, fast_mode=fast)
 
 
 def _deformable(backend, sparse):

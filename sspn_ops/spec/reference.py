@@ -7,6 +7,7 @@ gather them) or from the clamped coordinates (replicate padding).
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -33,17 +34,14 @@ def neighbours(t: Tensor, kernel_size: int, dilation: int, padding: str) -> Tens
     # Replicate: the clamped coordinates themselves, x_t(clamp(i + off_n)), rather than a
     # replicate pad by d·(k//2) and unfold, whose padded copy grows with the dilation (at the
     # largest dilation the contract allows it would not fit in memory).
-    rows = torch.arange(H, device=t.device)
-    cols = torch.arange(W, device=t.device)
-    out = []
-    for p in range(k * k):
-        if p == c:
-            continue
-        dy, dx = (p // k - k // 2) * dilation, (p % k - k // 2) * dilation
-        out.append(t.index_select(2, (rows + dy).clamp(0, H - 1)).index_select(3, (cols + dx).clamp(0, W - 1)))
-    if not out:  # kernel_size 1: no neighbour
-        return t.new_zeros(B, C, 0, H, W)
-    return torch.stack(out, dim=2)
+    # One gather of all neighbours at once through a (k*k-1, H, W) table of flat indices.
+    window = torch.tensor([p for p in range(k * k) if p != c], dtype=torch.long, device=t.device)
+    dy = ((window // k - k // 2) * dilation).view(-1, 1, 1)
+    dx = ((window % k - k // 2) * dilation).view(-1, 1, 1)
+    rows = (torch.arange(H, device=t.device).view(1, H, 1) + dy).clamp(0, H - 1)
+    cols = (torch.arange(W, device=t.device).view(1, 1, W) + dx).clamp(0, W - 1)
+    index = (rows * W + cols).reshape(-1)
+    return t.reshape(B, C, H * W)[:, :, index].view(B, C, k * k - 1, H, W)
 
 
 def dilated_propagate(
@@ -132,13 +130,17 @@ def propagate_unchecked(
 
 
 def bilinear_zero(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
-    """Samples x (B,C,H,W) at fractional positions py, px (B,H,W), DCN's rule: each of the four
-    corners outside the image contributes 0 (so a point at or beyond -1 or H/W reads 0).
+    """Samples x (B,C,H,W) at fractional positions py, px, DCN's rule: each of the four corners
+    outside the image contributes 0 (so a point at or beyond -1 or H/W reads 0). The positions
+    are (B,*S), any shape after the batch (e.g. (B,H,W), or (B,N,H,W) for N samples a pixel);
+    the result is (B,C,*S).
 
     A position that is NaN or ±Inf in either coordinate samples NaN (docs/design.md, "The op"):
     such a sample reads no pixel, so it passes no gradient to x or to the position; the NaN
     itself carries none. Positions must be floating point."""
     B, C, H, W = x.shape
+    shape = (B, C, *py.shape[1:])
+    samples = math.prod(py.shape[1:])
     bad = ~(torch.isfinite(py) & torch.isfinite(px))
     # Every index that reaches the gather comes from a finite, in-range position: .long() of a
     # NaN is undefined (in practice the most negative int64, an out-of-bounds index).
@@ -148,15 +150,15 @@ def bilinear_zero(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
     y0, x0 = torch.floor(py), torch.floor(px)
     ly, lx = py - y0, px - x0
     flat = x.reshape(B, C, H * W)
-    out = x.new_zeros(B, C, H, W)
+    out = x.new_zeros(shape)
     for dy, wy in ((0, 1 - ly), (1, ly)):
         for dx, wx in ((0, 1 - lx), (1, lx)):
             yy, xx = y0 + dy, x0 + dx
             valid = (yy >= 0) & (yy <= H - 1) & (xx >= 0) & (xx <= W - 1)
-            idx = (yy.clamp(0, H - 1) * W + xx.clamp(0, W - 1)).long().reshape(B, 1, H * W).expand(B, C, H * W)
+            idx = (yy.clamp(0, H - 1) * W + xx.clamp(0, W - 1)).long().reshape(B, 1, samples).expand(B, C, samples)
             # where, not a product with the mask: a corner outside reads nothing, even where the
             # clamped index holds a NaN or an Inf (in the backward too: 0 * NaN is NaN).
-            v = torch.where(valid.unsqueeze(1), flat.gather(2, idx).view(B, C, H, W), 0.0)
+            v = torch.where(valid.unsqueeze(1), flat.gather(2, idx).view(shape), 0.0)
             out = out + v * (wy * wx).unsqueeze(1)
     return torch.where(bad.unsqueeze(1), float("nan"), out)
 
@@ -224,16 +226,19 @@ def deformable_unchecked(
     def blend(t: Tensor) -> Tensor:
         return sparse_weight * sparse + (1 - sparse_weight) * t
 
+    # The kk sampling positions of every pixel, (B,kk,H,W), the same at every step; all kk
+    # samples of a step are taken at once (one gather a corner, not kk).
+    window = torch.arange(kk, device=x.device)
+    wy = ((window // k - k // 2) * dilation).to(x.dtype).view(1, kk, 1, 1)
+    wx = ((window % k - k // 2) * dilation).to(x.dtype).view(1, kk, 1, 1)
+    py = rows.unsqueeze(1) + wy + offset[:, 0::2]
+    px = cols.unsqueeze(1) + wx + offset[:, 1::2]
     state = x
     for t in range(iterations):
         if sparse is not None and (inject == "before"):
             state = blend(state)
-        out = x.new_zeros(B, C, H, W)
-        for n in range(kk):
-            py = rows + (n // k - k // 2) * dilation + offset[:, 2 * n]
-            px = cols + (n % k - k // 2) * dilation + offset[:, 2 * n + 1]
-            out = out + affinity[:, n : n + 1] * bilinear_zero(state, py, px)
-        state = out
+        # (B,1,kk,H,W) x (B,C,kk,H,W), summed over the window in its row-major order
+        state = (affinity.unsqueeze(1) * bilinear_zero(state, py, px)).sum(2)
         if sparse is not None and inject == "after":
             state = blend(state)
     return state if iterations > 0 else x.clone()
