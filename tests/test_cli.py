@@ -20,6 +20,7 @@ def _table_rows(text: str) -> dict:
     return rows
 
 
+@pytest.mark.slow
 def test_bench_prints_table_and_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert (
@@ -52,6 +53,7 @@ def test_bench_prints_table_and_json(tmp_path, capsys):
     assert all(r["median_ms"] > 0 for r in data["results"])
 
 
+@pytest.mark.slow
 def test_bench_with_compile_on_a_tiny_shape(capsys):
     assert (
         main(
@@ -228,6 +230,7 @@ def test_complete_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, messa
     assert err.startswith("sspn-ops complete: error: ") and message in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_demo_default_scene(tmp_path):
     pytest.importorskip("matplotlib")
     pytest.importorskip("cv2")

@@ -201,6 +201,7 @@ def shared_cases():
     return [(f, k, *make_input(k, f.rgb, f.depth)) for k in INPUTS for f in frames if applies(k, f.dataset)]
 
 
+@pytest.mark.slow
 def test_default_beats_linear_interpolation_on_the_shared_frames(shared_cases):
     """The main job's promise: lower mean REL and RMSE than linear interpolation in depth and
     in inverse depth (the strongest baselines) for every input kind, and 10% lower REL with

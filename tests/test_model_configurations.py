@@ -327,6 +327,7 @@ def depth_normals(depth: torch.Tensor) -> torch.Tensor:
     return n / n.norm(dim=1, keepdim=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_fits_a_real_frame(real_data, built, name):
     """12 Adam steps (the training recipe's lr) on one real NYUv2 frame at 48x64, 100 samples:

@@ -251,6 +251,7 @@ def test_checkpoints_without_model_options_load_from_their_weights(tmp_path):
         model_from_checkpoint(tmp_path / "bad.pt")
 
 
+@pytest.mark.slow
 def test_train_eval_complete_with_normals_from_files(tmp_path, capsys):
     """The issue's "done when": a model with normals trains and evaluates from files; eval and
     complete restore the option from the checkpoint."""

@@ -59,6 +59,7 @@ def losses(hist):
     return [r["loss"] for r in hist["steps"]]
 
 
+@pytest.mark.slow
 def test_resume_replays_the_loss_curve(frames, tmp_path):
     from sspn_ops.training.data import Augmentation
 
@@ -115,6 +116,7 @@ def _log(path):
         return [float(r["loss"]) for r in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_match_one(frames, tmp_path):
     # Four copies of one frame, keypoint sampling, no augmentation: every sample is the same, so
     # per-process batch norm (the CPU has no SyncBatchNorm) sees the statistics of the global batch.
@@ -188,6 +190,7 @@ def test_ddp_two_processes_match_one(frames, tmp_path):
     assert diff.max().item() <= 8 * 1e-3 * 1.01
 
 
+@pytest.mark.slow
 def test_ddp_averages_the_gradients_of_different_frames(frames, tmp_path):
     """The control the identical-frames test cannot give: each process gets a different frame
     (batch 2 split 1 + 1). Without the gradient all-reduce, rank 0 would end exactly where a
@@ -347,6 +350,7 @@ def test_command_errors_are_one_line(frames, tmp_path, capsys):
     assert "sampling 'lidar' needs" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_overfits_real_nyu_frames(real_data, tmp_path):
     """A short version of benchmarks/overfit_nyu.py (300 steps at 208x272 there): the loss must fall."""
     files = sorted(real_data.rglob("derived_h5/*.h5"))[:2]
