@@ -10,6 +10,7 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 
 add_library(sspn_kernels STATIC
+  csrc/common/cpu_isa.cpp
   csrc/common/parallel_for.cpp
   csrc/common/workspace.cpp
   csrc/propagate/config.cpp
@@ -18,7 +19,7 @@ add_library(sspn_kernels STATIC
   csrc/propagate/backward.cpp
   csrc/deformable/deformable.cpp)
 target_include_directories(sspn_kernels PUBLIC csrc)
-target_compile_options(sspn_kernels PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -fno-math-errno -Wno-psabi>)
+target_compile_options(sspn_kernels PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -fno-math-errno -ffp-contract=off -Wno-psabi>)
 set_target_properties(sspn_kernels PROPERTIES POSITION_INDEPENDENT_CODE ON)
 
 option(SSPN_OPENMP "Run the kernels' row loops through OpenMP" ON)

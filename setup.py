@@ -1,8 +1,10 @@
 """Builds sspn_ops.backends.cpu._C from csrc/ (the kernels) and python/ (the pybind11 bindings).
 
 The flags: -O3 for auto-vectorised row loops; -fno-math-errno lets the compiler vectorise
-without errno bookkeeping. No -ffast-math: it would reorder sums and break exactness against
-the reference and bit-identical results across machines. No -march=native: a built wheel
+without errno bookkeeping; -ffp-contract=off keeps a*b+c two roundings in every clone of a hot
+loop, so that the AVX2 and AVX-512 clones (which have fused multiply-add) give the results of
+the baseline one. No -ffast-math: it would reorder sums and break exactness against the
+reference and bit-identical results across machines. No -march=native: a built wheel
 must run on any x86-64 (or Arm) machine.
 """
 
@@ -12,7 +14,7 @@ from pathlib import Path
 from pybind11.setup_helpers import Pybind11Extension, build_ext
 from setuptools import setup
 
-compile_args = [] if sys.platform == "win32" else ["-O3", "-fno-math-errno", "-Wno-psabi"]
+compile_args = [] if sys.platform == "win32" else ["-O3", "-fno-math-errno", "-ffp-contract=off", "-Wno-psabi"]
 link_args = []
 # OpenMP on Linux, where torch's own libgomp.so.1 is what the loader binds us to (docs/design.md,
 # "CPU kernels"); elsewhere the std::thread pool in csrc/common/parallel_for.cpp.
@@ -24,6 +26,7 @@ ext = Pybind11Extension(
     "sspn_ops.backends.cpu._C",
     sources=[
         "python/bindings.cpp",
+        "csrc/common/cpu_isa.cpp",
         "csrc/common/parallel_for.cpp",
         "csrc/common/workspace.cpp",
         "csrc/propagate/config.cpp",

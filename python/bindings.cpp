@@ -13,6 +13,7 @@
 #include <thread>
 #include <vector>
 
+#include "common/cpu_isa.h"
 #include "common/parallel_for.h"
 #include "common/workspace.h"
 #include "deformable/deformable.h"
@@ -517,6 +518,25 @@ PYBIND11_MODULE(_C, m) {
       },
       "Chooses the forward the CPU kernels run ('auto': the padded one for small images; 'rows' "
       "or 'padded' force one, for tests and benchmarks); returns the previous choice.");
+  m.def(
+      "cpu_capability", [] { return std::string(sspn::isa_name(sspn::cpu_isa())); },
+      "The instruction set the kernels' hot loops run with: 'default', 'avx2' or 'avx512'.");
+  m.def(
+      "best_cpu_capability", [] { return std::string(sspn::isa_name(sspn::best_isa())); },
+      "The widest instruction set this build can use on this CPU.");
+  m.def(
+      "set_cpu_capability",
+      [](const std::string& name) {
+        sspn::Isa isa;
+        if (!sspn::parse_isa(name, isa))
+          throw py::value_error("capability must be 'default', 'avx2' or 'avx512', got '" + name + "'");
+        const std::string previous = sspn::isa_name(sspn::cpu_isa());
+        if (!sspn::set_isa(isa))
+          throw py::value_error("capability '" + name + "' is not available: this CPU and build go up to '" +
+                                sspn::isa_name(sspn::best_isa()) + "'");
+        return previous;
+      },
+      "Makes the kernels use the named instruction set (at most best_cpu_capability()); returns the previous one.");
   m.def("threading_backend", &sspn::threading_backend,
         "'openmp' (sharing torch's runtime) or 'pool' (std::thread pool).");
   m.def(

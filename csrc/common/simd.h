@@ -1,33 +1,36 @@
-// SIMD building blocks of the kernels' hot loops: GCC/clang generic vectors with unaligned
-// loads and stores, and the function multiversioning that compiles a hot loop for several
-// instruction sets in one portable build (docs/design.md, "CPU kernels").
+// SIMD building blocks of the kernels' hot loops: GCC/clang generic vectors of the width the
+// running CPU's instruction set has, with unaligned loads and stores, and the macro that
+// compiles a hot loop once per instruction set and calls the one chosen at run time
+// (common/cpu_isa.h; docs/design.md, "CPU kernels").
 #pragma once
 
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
+
+#include "common/cpu_isa.h"
 
 namespace sspn {
 
-// GCC/clang generic vectors: 64 bytes, lowered to whatever the target clone has (four SSE
-// registers by default, one AVX-512 register where available).
-template <typename T>
-struct Vec64;
-template <>
-struct Vec64<float> {
-  typedef float type __attribute__((vector_size(64)));
-  typedef int32_t index;
-  typedef int32_t mask __attribute__((vector_size(64)));  // a lane comparison's result
-  static constexpr int lanes = 16;
-  static mask iota() { return mask{0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15}; }
+// A vector of `Bytes` bytes of T: 16 (SSE2, NEON), 32 (AVX2) or 64 (AVX-512). A loop compiled
+// for one instruction set uses its native width: a generic vector wider than the registers is
+// lowered through the stack (the AVX2 build of 64-byte vectors spent most of its time spilling,
+// 2.6x slower than 32-byte ones).
+template <typename T, int Bytes>
+struct Vec {
+  typedef T type __attribute__((vector_size(Bytes)));
+  typedef std::conditional_t<sizeof(T) == 4, int32_t, int64_t> index;
+  typedef index mask __attribute__((vector_size(Bytes)));  // a lane comparison's result
+  static constexpr int lanes = Bytes / static_cast<int>(sizeof(T));
+  static inline __attribute__((always_inline)) mask iota() {
+    mask m = {};
+    for (int i = 0; i < lanes; ++i) m[i] = i;
+    return m;
+  }
 };
-template <>
-struct Vec64<double> {
-  typedef double type __attribute__((vector_size(64)));
-  typedef int64_t index;
-  typedef int64_t mask __attribute__((vector_size(64)));
-  static constexpr int lanes = 8;
-  static mask iota() { return mask{0, 1, 2, 3, 4, 5, 6, 7}; }
-};
+
+// The widest vector any build uses: the slack a kernel leaves past a buffer it reads in blocks.
+constexpr int kMaxVectorBytes = 64;
 
 template <typename V, typename T>
 inline __attribute__((always_inline)) V load(const T* p) {
@@ -40,15 +43,31 @@ inline __attribute__((always_inline)) void store(T* p, const V& v) {
   std::memcpy(p, &v, sizeof(V));
 }
 
-// Compiled for several instruction sets, chosen at load time (GCC/clang function
-// multiversioning), so one portable build still runs AVX-512 or AVX2 where the CPU has them.
-// Only on functions defined in a .cpp, next to their callers, never in a header: a
-// multiversioned function emitted by several translation units can duplicate its ifunc
-// resolver.
-#if defined(__x86_64__) && defined(__ELF__) && !defined(SSPN_NO_MULTIVERSION)
-#define SSPN_MULTIVERSION __attribute__((target_clones("avx512f", "avx2,fma", "default")))
+// SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY) defines `void NAME PARAMS`, which runs
+// `BODY<Bytes> ARGS` compiled for the instruction set cpu_isa() chose, with that set's vector
+// width. BODY is a function template whose first parameter is the vector width in bytes and
+// which is always inlined, so that everything it runs is compiled for that instruction set.
+// Every clone computes each lane with the same operations in the same order, and the build
+// forbids contracting a*b+c into one rounding (-ffp-contract=off, setup.py), so all clones
+// give bit-identical results (tests/test_cpu_isa.py). Only in a .cpp, next to the callers.
+#if SSPN_ISA_DISPATCH
+#define SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY)                                 \
+  __attribute__((target("avx512f"))) void NAME##_avx512 PARAMS { BODY<64> ARGS; } \
+  __attribute__((target("avx2"))) void NAME##_avx2 PARAMS { BODY<32> ARGS; }      \
+  void NAME##_base PARAMS { BODY<16> ARGS; }                                      \
+  inline void NAME PARAMS {                                                       \
+    switch (cpu_isa()) {                                                          \
+      case Isa::Avx512:                                                           \
+        return NAME##_avx512 ARGS;                                                \
+      case Isa::Avx2:                                                             \
+        return NAME##_avx2 ARGS;                                                  \
+      default:                                                                    \
+        return NAME##_base ARGS;                                                  \
+    }                                                                             \
+  }
 #else
-#define SSPN_MULTIVERSION
+#define SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY) \
+  inline void NAME PARAMS { BODY<16> ARGS; }
 #endif
 
 }  // namespace sspn

@@ -35,25 +35,11 @@ inline void sources_of(int64_t j, int off, int64_t N, bool zeros, int64_t& lo, i
   hi = std::min<int64_t>(hi, N - 1);
 }
 
-// sum += sum_n a[n] * h[n] over columns [c0, c1): the backward's gather of dL/dS.
-#define SSPN_GATHER(T, NAME)                                                                                  \
-  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* h, int64_t c0, int64_t c1, T* sum) { \
-    interior_impl<T, true, true, false>(nb, a, h, nullptr, c0, c1, sum, nullptr);                             \
-  }
-SSPN_GATHER(float, gather_f32)
-SSPN_GATHER(double, gather_f64)
-#undef SSPN_GATHER
-inline void gather(int nb, const float* const* a, const float* const* h, int64_t c0, int64_t c1, float* sum) {
-  gather_f32(nb, a, h, c0, c1, sum);
-}
-inline void gather(int nb, const double* const* a, const double* const* h, int64_t c0, int64_t c1, double* sum) {
-  gather_f64(nb, a, h, c0, c1, sum);
-}
-
 // The weights of row r: w_n = a_n * q(nb_n) for every neighbour into wn (NB rows of W), and
 // w_c into wc. Iteration-independent, so the backward's final pass computes them once per row.
 template <typename T>
-void weights_row(const Geometry& g, const T* aff, const T* conf, int64_t r, T* wn, T* wc) {
+inline __attribute__((always_inline)) void weights_row(const Geometry& g, const T* aff, const T* conf, int64_t r, T* wn,
+                                                       T* wc) {
   const int64_t W = g.W, P = g.P, H = g.H;
   std::fill(wc, wc + W, T(0));
   for (int n = 0; n < g.neighbours; ++n) {
@@ -87,11 +73,22 @@ void weights_row(const Geometry& g, const T* aff, const T* conf, int64_t r, T* w
   }
 }
 
+// dst = q * gs + [current] wc * ((1 - w) * gi or gi): the last stage of a gather row.
+template <bool kConf, bool kCurrent, bool kBlend, typename T>
+inline __attribute__((always_inline)) void finish_gather(int64_t W, const T* gs, const T* gi, const T* q, const T* wc,
+                                                         const T* w, T* dst) {
+  for (int64_t col = 0; col < W; ++col) {
+    T v = kConf ? q[col] * gs[col] : gs[col];
+    if (kCurrent) v += wc[col] * (kBlend ? (T(1) - w[col]) * gi[col] : gi[col]);
+    dst[col] = v;
+  }
+}
+
 // Backward sweep of step t at row r: dL/dS_t row r from the rows of dL/dS_{t+1} in `gin`,
 //   dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
 // h = (1-sw) dL/dS_{t+1} when step t blends. Only this chain runs in the sweep; what the
 // gradients of the weights need is summed afterwards in one pass (accumulate_rows).
-template <typename T>
+template <int Bytes, typename T>
 inline __attribute__((always_inline)) void backward_gather_row(const Geometry& g, const BackwardBuffers<T>& buf,
                                                                const T* wc_plane, int64_t b, int64_t r,
                                                                const RowSource<T>& gin, T* gout, int64_t out_stride,
@@ -149,7 +146,8 @@ inline __attribute__((always_inline)) void backward_gather_row(const Geometry& g
       for (int i = 0; i < nb; ++i)
         hp[i] = (blend ? hb.data() + (u_of[i] * C + ch) * W : gin.row(ch, ri_of[i])) - dx_of[i];
       T* out = gsum + ch * W;
-      gather(nb, ap, hp, c_lo, c_hi, out);
+      // out += sum_n a[n] * h[n] over the columns where every source is inside.
+      interior_impl<Bytes, T, true, true, false>(nb, ap, hp, nullptr, c_lo, c_hi, out, nullptr);
       auto edge = [&](int64_t col) {
         for (int i = 0; i < nb; ++i) {
           const int64_t ci = col - dx_of[i];
@@ -203,14 +201,16 @@ inline __attribute__((always_inline)) void backward_gather_row(const Geometry& g
   const T* q = conf ? conf + r * W : nullptr;
   const T* w = blend ? sw + r * W : nullptr;
   for (int64_t ch = 0; ch < C; ++ch) {
-    T* dst = gout + ch * out_stride;
     const T* gs = gsum + ch * W;
     const T* gi = gin.row(ch, r);
-    for (int64_t col = 0; col < W; ++col) {
-      T v = q ? q[col] * gs[col] : gs[col];
-      if (g.current) v += wc[col] * (w ? (T(1) - w[col]) * gi[col] : gi[col]);
-      dst[col] = v;
-    }
+    T* dst = gout + ch * out_stride;
+    // One loop per case, so that each vectorises (a test inside the loop kept it scalar).
+    if (q && g.current && w) finish_gather<true, true, true>(W, gs, gi, q, wc, w, dst);
+    else if (q && g.current) finish_gather<true, true, false>(W, gs, gi, q, wc, w, dst);
+    else if (q) finish_gather<true, false, false>(W, gs, gi, q, wc, w, dst);
+    else if (g.current && w) finish_gather<false, true, true>(W, gs, gi, q, wc, w, dst);
+    else if (g.current) finish_gather<false, true, false>(W, gs, gi, q, wc, w, dst);
+    else finish_gather<false, false, false>(W, gs, gi, q, wc, w, dst);
   }
 }
 
@@ -240,18 +240,21 @@ struct BlockArgs {
 // it did not do (the tail is left to the generic path). The blocks store, never add, so the
 // last one may end at c1 and overlap the one before: at small widths that replaces a scalar
 // tail as long as the rest of the row.
-template <typename T>
+// kNb > 0: exactly kNb usable neighbours, known at compile time, so that a block's sums can
+// stay in registers (the 3x3 window's 8: with a run-time count they lived on the stack).
+template <int Bytes, int kNb, typename T>
 inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0, int64_t c1) {
-  using V = typename Vec64<T>::type;
-  constexpr int L = Vec64<T>::lanes;
+  using V = typename Vec<T, Bytes>::type;
+  constexpr int L = Vec<T, Bytes>::lanes;
   const Geometry& g = A.g;
   const int64_t W = g.W, C = g.C, P = g.P, n_all = g.B * C * P;
   const int NB = g.neighbours, T_ = g.iterations;
+  const int nb = kNb ? kNb : A.nb;
   const int64_t row0 = A.b * C * P + A.r * W;  // offset of (b, ch=0, r, 0)
   const T* swb = g.sparse ? A.buf.sparse_weight + A.b * P + A.r * W : nullptr;
   auto block = [&](int64_t col) __attribute__((always_inline)) {
-    V Gv[kMaxNb], wv[kMaxNb];
-    for (int i = 0; i < A.nb; ++i) {
+    V Gv[kNb ? kNb : kMaxNb], wv[kNb ? kNb : kMaxNb];
+    for (int i = 0; i < nb; ++i) {
       Gv[i] = V{};
       wv[i] = load<V>(A.wn + A.act_n[i] * W + col);
     }
@@ -269,7 +272,7 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
         const T* Sp = St + A.b * C * P + ch * P;
         const V y = g.current ? load<V>(St + o) : load<V>(A.buf.x + o);
         V xp = wc * y;
-        for (int i = 0; i < A.nb; ++i) {
+        for (int i = 0; i < nb; ++i) {
           const V sv = load<V>(Sp + A.soff[i] + col);
           Gv[i] += h * sv;
           xp += wv[i] * sv;
@@ -282,7 +285,7 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
         if (!g.current) g0[ch] += wc * h;
       }
     }
-    for (int i = 0; i < A.nb; ++i) store(A.G + A.act_n[i] * W + col, Gv[i]);
+    for (int i = 0; i < nb; ++i) store(A.G + A.act_n[i] * W + col, Gv[i]);
     store(A.G + NB * W + col, Gc);
     store(A.gw + col, gw);
     for (int64_t ch = 0; ch < C; ++ch) {
@@ -299,7 +302,7 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
   return col;
 }
 
-template <typename T>
+template <int Bytes, typename T>
 inline __attribute__((always_inline)) void accumulate_rows(const Geometry& g, const PropagateConfig& cfg,
                                                            const BackwardBuffers<T>& buf, const T* const* gS, T* E,
                                                            int64_t begin, int64_t end) {
@@ -392,7 +395,8 @@ inline __attribute__((always_inline)) void accumulate_rows(const Geometry& g, co
     int64_t done_to = lo_all;
     if (C <= kMaxBlockChannels) {
       BlockArgs<T> ba{g, cfg, buf, gS, b, r, nb, act_n, soff, wn, wc, G, gsr, gw, gx0};
-      done_to = accumulate_blocks(ba, lo_all, hi_all);
+      done_to =
+          nb == 8 ? accumulate_blocks<Bytes, 8>(ba, lo_all, hi_all) : accumulate_blocks<Bytes, 0>(ba, lo_all, hi_all);
     }
     generic(0, lo_all);
     generic(done_to, W);
@@ -426,11 +430,14 @@ inline __attribute__((always_inline)) void accumulate_rows(const Geometry& g, co
       const T* Gn = G + n * W;
       T* dst = ga + g.channel[n] * P + r * W;
       T* e = E ? E + (b * NB + n) * P + r * W : nullptr;
-      for (int64_t col = 0; col < W; ++col) {
-        const T en = g.derived_centre ? Gn[col] - Gc[col] : Gn[col];
-        if (e) e[col] = en;
-        dst[col] = en;
+      // Separate loops: a conditional store in one became a masked store, microcoded on AMD
+      // (15% of the backward at 960x640 on a 2-core EPYC).
+      if (g.derived_centre) {
+        for (int64_t col = 0; col < W; ++col) dst[col] = Gn[col] - Gc[col];
+      } else {
+        std::copy(Gn, Gn + W, dst);
       }
+      if (e) std::copy(dst, dst + W, e);
     }
     if (!g.derived_centre) std::copy(Gc, Gc + W, ga + g.centre_channel * P + r * W);
     if (conf) {
@@ -493,38 +500,20 @@ void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, cons
   }
 }
 
-// The two heavy backward loops, compiled per instruction set like `gather` (and `interior` in
-// forward.cpp).
-#define SSPN_BACKWARD_CLONES(T, SUFFIX)                                                                                \
-  SSPN_MULTIVERSION void gather_row_##SUFFIX(const Geometry& g, const BackwardBuffers<T>& buf, const T* wc, int64_t b, \
-                                             int64_t r, const RowSource<T>& gin, T* gout, int64_t stride,              \
-                                             bool blend) {                                                             \
-    backward_gather_row<T>(g, buf, wc, b, r, gin, gout, stride, blend);                                                \
-  }                                                                                                                    \
-  SSPN_MULTIVERSION void accumulate_##SUFFIX(const Geometry& g, const PropagateConfig& cfg,                            \
-                                             const BackwardBuffers<T>& buf, const T* const* gS, T* E, int64_t begin,   \
-                                             int64_t end) {                                                            \
-    accumulate_rows<T>(g, cfg, buf, gS, E, begin, end);                                                                \
-  }
-SSPN_BACKWARD_CLONES(float, f32)
-SSPN_BACKWARD_CLONES(double, f64)
+// The two heavy backward loops, compiled per instruction set (SSPN_ISA_CLONES, common/simd.h),
+// like `interior` in forward.cpp.
+#define SSPN_BACKWARD_CLONES(T)                                                                                      \
+  SSPN_ISA_CLONES(gather_row,                                                                                        \
+                  (const Geometry& g, const BackwardBuffers<T>& buf, const T* wc, int64_t b, int64_t r,              \
+                   const RowSource<T>& gin, T* gout, int64_t stride, bool blend),                                    \
+                  (g, buf, wc, b, r, gin, gout, stride, blend), backward_gather_row)                                 \
+  SSPN_ISA_CLONES(accumulate,                                                                                        \
+                  (const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<T>& buf, const T* const* gS, \
+                   T* E, int64_t begin, int64_t end),                                                                \
+                  (g, cfg, buf, gS, E, begin, end), accumulate_rows)
+SSPN_BACKWARD_CLONES(float)
+SSPN_BACKWARD_CLONES(double)
 #undef SSPN_BACKWARD_CLONES
-inline void gather_row(const Geometry& g, const BackwardBuffers<float>& buf, const float* wc, int64_t b, int64_t r,
-                       const RowSource<float>& gin, float* gout, int64_t stride, bool blend) {
-  gather_row_f32(g, buf, wc, b, r, gin, gout, stride, blend);
-}
-inline void gather_row(const Geometry& g, const BackwardBuffers<double>& buf, const double* wc, int64_t b, int64_t r,
-                       const RowSource<double>& gin, double* gout, int64_t stride, bool blend) {
-  gather_row_f64(g, buf, wc, b, r, gin, gout, stride, blend);
-}
-inline void accumulate(const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<float>& buf,
-                       const float* const* gS, float* E, int64_t begin, int64_t end) {
-  accumulate_f32(g, cfg, buf, gS, E, begin, end);
-}
-inline void accumulate(const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<double>& buf,
-                       const double* const* gS, double* E, int64_t begin, int64_t end) {
-  accumulate_f64(g, cfg, buf, gS, E, begin, end);
-}
 
 // Buffers the kernels fill completely before reading: cached, not zero-initialised.
 template <typename T>

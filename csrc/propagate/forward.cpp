@@ -31,29 +31,25 @@ namespace {
 
 // The forward's weighted sums over the neighbours: interior_impl (interior.h) compiled per
 // instruction set.
-#define SSPN_INTERIOR(T, NAME)                                                                                         \
-  SSPN_MULTIVERSION void NAME(int nb, const T* const* a, const T* const* q, const T* const* s, int64_t c0, int64_t c1, \
-                              T* wsum, T* acc, bool sum) {                                                             \
-    if (q) {                                                                                                           \
-      if (sum) interior_impl<T, true, true>(nb, a, q, s, c0, c1, wsum, acc);                                           \
-      else interior_impl<T, true, false>(nb, a, q, s, c0, c1, wsum, acc);                                              \
-    } else {                                                                                                           \
-      if (sum) interior_impl<T, false, true>(nb, a, q, s, c0, c1, wsum, acc);                                          \
-      else interior_impl<T, false, false>(nb, a, q, s, c0, c1, wsum, acc);                                             \
-    }                                                                                                                  \
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void interior_any(int nb, const T* const* a, const T* const* q, const T* const* s,
+                                                        int64_t c0, int64_t c1, T* wsum, T* acc, bool sum) {
+  if (q) {
+    if (sum) interior_impl<Bytes, T, true, true>(nb, a, q, s, c0, c1, wsum, acc);
+    else interior_impl<Bytes, T, true, false>(nb, a, q, s, c0, c1, wsum, acc);
+  } else {
+    if (sum) interior_impl<Bytes, T, false, true>(nb, a, q, s, c0, c1, wsum, acc);
+    else interior_impl<Bytes, T, false, false>(nb, a, q, s, c0, c1, wsum, acc);
   }
-SSPN_INTERIOR(float, interior_f32)
-SSPN_INTERIOR(double, interior_f64)
-#undef SSPN_INTERIOR
-
-inline void interior(int nb, const float* const* a, const float* const* q, const float* const* s, int64_t c0,
-                     int64_t c1, float* wsum, float* acc, bool sum) {
-  interior_f32(nb, a, q, s, c0, c1, wsum, acc, sum);
 }
-inline void interior(int nb, const double* const* a, const double* const* q, const double* const* s, int64_t c0,
-                     int64_t c1, double* wsum, double* acc, bool sum) {
-  interior_f64(nb, a, q, s, c0, c1, wsum, acc, sum);
-}
+SSPN_ISA_CLONES(interior,
+                (int nb, const float* const* a, const float* const* q, const float* const* s, int64_t c0, int64_t c1,
+                 float* wsum, float* acc, bool sum),
+                (nb, a, q, s, c0, c1, wsum, acc, sum), interior_any)
+SSPN_ISA_CLONES(interior,
+                (int nb, const double* const* a, const double* const* q, const double* const* s, int64_t c0, int64_t c1,
+                 double* wsum, double* acc, bool sum),
+                (nb, a, q, s, c0, c1, wsum, acc, sum), interior_any)
 
 // Forward row: out row r of x'_t (blended if `blend`) from the rows of S_t in `S`.
 template <typename T>

@@ -2,8 +2,9 @@
 // block of columns at a time with the block's weight sum and accumulator held in registers
 // across all neighbours (streaming them through memory once per neighbour costs more than the
 // arithmetic). Shared by the forward (`interior`, forward.cpp) and the backward (`gather`,
-// backward.cpp), each of which compiles it per instruction set (SSPN_MULTIVERSION,
-// common/simd.h) in its own .cpp: always inlined, it is compiled into every clone.
+// backward.cpp), each of which compiles it per instruction set (SSPN_ISA_CLONES,
+// common/simd.h) in its own .cpp: always inlined, it is compiled into every clone, with the
+// clone's vector width `Bytes`.
 //
 // a[n], q[n], s[n] point at the row of neighbour n, already shifted by its dx, so that
 // element `col` is the value for output column `col`. q == nullptr: no confidence.
@@ -28,12 +29,13 @@ inline __attribute__((always_inline)) void interior_block(int nb, const T* const
   }
 }
 
-template <typename T, bool kConf, bool kSum, bool kAcc = true>
+template <int Bytes, typename T, bool kConf, bool kSum, bool kAcc = true>
 inline __attribute__((always_inline)) void interior_impl(int nb, const T* const* a, const T* const* q,
                                                          const T* const* s, int64_t c0, int64_t c1, T* wsum, T* acc) {
-  using V = typename Vec64<T>::type;
-  using M = typename Vec64<T>::mask;
-  constexpr int L = Vec64<T>::lanes;
+  using Traits = Vec<T, Bytes>;
+  using V = typename Traits::type;
+  using M = typename Traits::mask;
+  constexpr int L = Traits::lanes;
   int64_t col = c0;
   for (; col + 2 * L <= c1; col += 2 * L) {
     V ws0 = {}, ws1 = {}, ac0 = {}, ac1 = {};
@@ -74,7 +76,7 @@ inline __attribute__((always_inline)) void interior_impl(int nb, const T* const*
     const int64_t base = c1 - L;
     V ws, ac;
     interior_block<T, kConf, kSum, kAcc>(nb, a, q, s, base, ws, ac);
-    const M fresh = Vec64<T>::iota() >= static_cast<typename Vec64<T>::index>(col - base);
+    const M fresh = Traits::iota() >= static_cast<typename Traits::index>(col - base);
     if (kSum) store(wsum + base, load<V>(wsum + base) + (fresh ? ws : V{}));
     if (kAcc) store(acc + base, load<V>(acc + base) + (fresh ? ac : V{}));
     col = c1;

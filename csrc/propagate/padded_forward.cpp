@@ -33,7 +33,7 @@ struct Frame {
   int64_t i0, i1;  // the flat run of the image's pixels: first, one past the last
   Frame(int64_t H_, int64_t W_, int64_t p_) : H(H_), W(W_), p(p_), Wp(W_ + 2 * p_), Hp(H_ + 2 * p_) {
     plane = Hp * Wp;
-    alloc = plane + Vec64<T>::lanes;
+    alloc = plane + kMaxVectorBytes / static_cast<int64_t>(sizeof(T));
     i0 = p * Wp + p;
     i1 = (p + H - 1) * Wp + p + W;
   }
@@ -102,10 +102,10 @@ struct StepArgs {
   int64_t C, stride, i0, i1;
 };
 
-template <typename T, bool kConf, bool kDerived, bool kBlend>
+template <int Bytes, typename T, bool kConf, bool kDerived, bool kBlend>
 inline __attribute__((always_inline)) void padded_step_impl(const StepArgs<T>& s) {
-  using V = typename Vec64<T>::type;
-  constexpr int L = Vec64<T>::lanes;
+  using V = typename Vec<T, Bytes>::type;
+  constexpr int L = Vec<T, Bytes>::lanes;
   for (int64_t i = s.i0; i < s.i1; i += L) {
     V ws = {};
     for (int64_t ch = 0; ch < s.C; ++ch) {
@@ -128,32 +128,32 @@ inline __attribute__((always_inline)) void padded_step_impl(const StepArgs<T>& s
   }
 }
 
-template <typename T>
-inline __attribute__((always_inline)) void padded_step_dispatch(const StepArgs<T>& s) {
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void padded_step_any(const StepArgs<T>& s) {
   const bool conf = s.q != nullptr, derived = s.ac == nullptr, blend = s.sw != nullptr;
   const int variant = conf * 4 + derived * 2 + blend;
   switch (variant) {
     case 0:
-      return padded_step_impl<T, false, false, false>(s);
+      return padded_step_impl<Bytes, T, false, false, false>(s);
     case 1:
-      return padded_step_impl<T, false, false, true>(s);
+      return padded_step_impl<Bytes, T, false, false, true>(s);
     case 2:
-      return padded_step_impl<T, false, true, false>(s);
+      return padded_step_impl<Bytes, T, false, true, false>(s);
     case 3:
-      return padded_step_impl<T, false, true, true>(s);
+      return padded_step_impl<Bytes, T, false, true, true>(s);
     case 4:
-      return padded_step_impl<T, true, false, false>(s);
+      return padded_step_impl<Bytes, T, true, false, false>(s);
     case 5:
-      return padded_step_impl<T, true, false, true>(s);
+      return padded_step_impl<Bytes, T, true, false, true>(s);
     case 6:
-      return padded_step_impl<T, true, true, false>(s);
+      return padded_step_impl<Bytes, T, true, true, false>(s);
     default:
-      return padded_step_impl<T, true, true, true>(s);
+      return padded_step_impl<Bytes, T, true, true, true>(s);
   }
 }
 
-SSPN_MULTIVERSION void padded_step(const StepArgs<float>& s) { padded_step_dispatch(s); }
-SSPN_MULTIVERSION void padded_step(const StepArgs<double>& s) { padded_step_dispatch(s); }
+SSPN_ISA_CLONES(padded_step, (const StepArgs<float>& s), (s), padded_step_any)
+SSPN_ISA_CLONES(padded_step, (const StepArgs<double>& s), (s), padded_step_any)
 
 template <typename T>
 void padded_image(const Geometry& g, const Frame<T>& f, const PropagateConfig& cfg, const ForwardBuffers<T>& buf,
