@@ -317,6 +317,8 @@ def empty_c(t: Tensor) -> Tensor:
     """An uninitialised tensor of t's shape, dtype and device, in C order. The kernels write
     flat C-ordered buffers; ``torch.empty_like(t)`` would keep t's strides (channels_last, a
     transposed view), so every output and gradient a backend allocates comes from here."""
+    if t.is_contiguous():  # (empty_like's memory-format argument alone costs 0.3 µs a call)
+        return torch.empty_like(t)
     return torch.empty_like(t, memory_format=torch.contiguous_format)
 
 
@@ -334,9 +336,10 @@ def or_empty(t: Optional[Tensor], like: Tensor) -> Tensor:
     return t if t is not None else like.new_empty(0)
 
 
-def contiguous(tensors: Sequence[Optional[Tensor]]) -> tuple:
-    """The tensors in C order (the kernels index flat buffers), None kept."""
-    return tuple(None if t is None else t.contiguous() for t in tensors)
+def contiguous(tensors: Sequence[Optional[Tensor]]) -> list:
+    """The tensors in C order (the kernels index flat buffers), None kept (a list comprehension:
+    a generator into tuple() costs twice as much on a small call)."""
+    return [None if t is None else t.contiguous() for t in tensors]
 
 
 def address(t: Optional[Tensor]) -> int:

@@ -76,9 +76,15 @@ def register_backend(backend: Backend, prefer_for: tuple[str, ...] = ()) -> None
 
 
 def _default(op: str, device_type: str) -> Backend:
+    # Attribute reads, not runs_on()/runner() calls: this runs on every call of the op.
+    dilated = op == "dilated_propagate"
     for candidate in PREFERENCE.get(device_type, ()):
         b = BACKENDS[candidate]
-        if b.unavailable_reason is None and b.runs_on(device_type) and b.runner(op) is not None:
+        if (
+            b.unavailable_reason is None
+            and (not b.device_types or device_type in b.device_types)
+            and (b.dilated if dilated else b.deformable) is not None
+        ):
             return b
     return BACKENDS["reference"]
 

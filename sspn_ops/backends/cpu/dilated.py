@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, address, addresses, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, or_empty, register
 from .extension import native, require_extension, workspace_states
 
 
@@ -41,9 +41,9 @@ def _forward(
         affinity.shape[1],
         x.data_ptr(),
         affinity.data_ptr(),
-        address(confidence),
-        address(sparse),
-        address(sparse_weight),
+        0 if confidence is None else confidence.data_ptr(),  # (inline: a call each costs 5% of a small call)
+        0 if sparse is None else sparse.data_ptr(),
+        0 if sparse_weight is None else sparse_weight.data_ptr(),
         out.data_ptr(),
         states.data_ptr() if save_states and iterations > 0 else 0,
         kernel_size,
