@@ -242,6 +242,8 @@ struct BlockArgs {
 // tail as long as the rest of the row.
 // kNb > 0: exactly kNb usable neighbours, known at compile time, so that a block's sums can
 // stay in registers (the 3x3 window's 8: with a run-time count they lived on the stack).
+constexpr int64_t kAhead = 64;  // elements a prefetch runs ahead (4 cache lines of floats)
+
 template <int Bytes, int kNb, typename T>
 inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0, int64_t c1) {
   using V = typename Vec<T, Bytes>::type;
@@ -262,11 +264,17 @@ inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<
     const V wc = load<V>(A.wc + col);
     const V sw = swb ? load<V>(swb + col) : V{};
     const V one = V{} + T(1);
+    const int64_t lead = nb > 0 ? A.soff[nb - 1] : 0;  // the last neighbour's row is the lowest
     for (int t = 0; t < T_; ++t) {
       const bool blend = g.blends(t, A.cfg.inject);
       const T* St = A.buf.states + t * n_all;
       for (int64_t ch = 0; ch < C; ++ch) {
         const int64_t o = row0 + ch * P + col;
+        // Ahead of the block along the row: dL/dS_{t+1} and the state's leading row are the
+        // streams this row reads first (the others were read by earlier rows); with ~20 of them
+        // the hardware prefetcher fell behind (-10% of the backward at 960x640, 2-core EPYC).
+        __builtin_prefetch(A.gS[t + 1] + o + kAhead);
+        __builtin_prefetch(St + A.b * C * P + ch * P + lead + col + kAhead);
         const V gv = load<V>(A.gS[t + 1] + o);
         const V h = blend ? (one - sw) * gv : gv;
         const T* Sp = St + A.b * C * P + ch * P;
@@ -462,8 +470,9 @@ inline __attribute__((always_inline)) void accumulate_rows(const Geometry& g, co
 }
 
 // grad_confidence(j) = sum_n sum_{i: nb_n(i) = j} a_n(i) E_n(i), rows [begin, end).
-template <typename T>
-void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, const T* E, int64_t begin, int64_t end) {
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf,
+                                                                const T* E, int64_t begin, int64_t end) {
   const int64_t W = g.W, P = g.P, H = g.H;
   const int NB = g.neighbours;
   for (int64_t row = begin; row < end; ++row) {
@@ -500,8 +509,21 @@ void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, cons
   }
 }
 
-// The two heavy backward loops, compiled per instruction set (SSPN_ISA_CLONES, common/simd.h),
-// like `interior` in forward.cpp.
+// w_c of rows [begin, end) into wc (B,H,W): the sweep's current-centre term.
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void centre_weight_rows(const Geometry& g, const BackwardBuffers<T>& buf, T* wc,
+                                                              int64_t begin, int64_t end) {
+  std::vector<T>& wn = scratch<T, kRow>(static_cast<size_t>(g.W * g.neighbours));
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / g.H, r = row % g.H;
+    weights_row(g, buf.affinity + b * g.K * g.P, buf.confidence ? buf.confidence + b * g.P : nullptr, r, wn.data(),
+                wc + b * g.P + r * g.W);
+  }
+}
+
+// The backward's row loops, compiled per instruction set (SSPN_ISA_CLONES, common/simd.h), like
+// `interior` in forward.cpp: those with explicit vectors at the set's width, the others so that
+// their loops are auto-vectorised for it (at the baseline they were a tenth of the backward).
 #define SSPN_BACKWARD_CLONES(T)                                                                                      \
   SSPN_ISA_CLONES(gather_row,                                                                                        \
                   (const Geometry& g, const BackwardBuffers<T>& buf, const T* wc, int64_t b, int64_t r,              \
@@ -510,7 +532,13 @@ void confidence_grad_rows(const Geometry& g, const BackwardBuffers<T>& buf, cons
   SSPN_ISA_CLONES(accumulate,                                                                                        \
                   (const Geometry& g, const PropagateConfig& cfg, const BackwardBuffers<T>& buf, const T* const* gS, \
                    T* E, int64_t begin, int64_t end),                                                                \
-                  (g, cfg, buf, gS, E, begin, end), accumulate_rows)
+                  (g, cfg, buf, gS, E, begin, end), accumulate_rows)                                                 \
+  SSPN_ISA_CLONES(centre_weights,                                                                                    \
+                  (const Geometry& g, const BackwardBuffers<T>& buf, T* wc, int64_t begin, int64_t end),             \
+                  (g, buf, wc, begin, end), centre_weight_rows)                                                      \
+  SSPN_ISA_CLONES(confidence_grad,                                                                                   \
+                  (const Geometry& g, const BackwardBuffers<T>& buf, const T* E, int64_t begin, int64_t end),        \
+                  (g, buf, E, begin, end), confidence_grad_rows)
 SSPN_BACKWARD_CLONES(float)
 SSPN_BACKWARD_CLONES(double)
 #undef SSPN_BACKWARD_CLONES
@@ -550,14 +578,8 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   // w_c per pixel, for the current-centre term of the sweep (iteration-independent).
   const auto wc_plane = uninitialized<T>(g.current ? g.B * g.P : 0);
   if (g.current) {
-    parallel_for(rows, num_threads, [&](int64_t begin, int64_t end) {
-      std::vector<T>& wn = scratch<T, kRow>(static_cast<size_t>(g.W * g.neighbours));
-      for (int64_t row = begin; row < end; ++row) {
-        const int64_t b = row / g.H, r = row % g.H;
-        weights_row(g, buf.affinity + b * g.K * g.P, buf.confidence ? buf.confidence + b * g.P : nullptr, r, wn.data(),
-                    static_cast<T*>(wc_plane->data()) + b * g.P + r * g.W);
-      }
-    });
+    T* wc = static_cast<T*>(wc_plane->data());
+    parallel_for(rows, num_threads, [&](int64_t begin, int64_t end) { centre_weights(g, buf, wc, begin, end); });
   }
   // The sweep: steps T-1 .. 0 in fused groups (sweep_band); level j of a group is step
   // t_hi - j, reading dL/dS_{t+1} and writing dL/dS_t, own rows also into the history.
@@ -590,7 +612,7 @@ void propagate_backward(const PropagateConfig& cfg, const BackwardBuffers<T>& bu
   T* Ep = buf.grad_confidence ? static_cast<T*>(E->data()) : nullptr;
   const T* const* table = gS_table.data();
   parallel_for(rows, num_threads, [&](int64_t b, int64_t e) { accumulate(g, cfg, buf, table, Ep, b, e); });
-  if (Ep) parallel_for(rows, num_threads, [&](int64_t b, int64_t e) { confidence_grad_rows(g, buf, Ep, b, e); });
+  if (Ep) parallel_for(rows, num_threads, [&](int64_t b, int64_t e) { confidence_grad(g, buf, Ep, b, e); });
 }
 
 template void propagate_backward<float>(const PropagateConfig&, const BackwardBuffers<float>&, int);
