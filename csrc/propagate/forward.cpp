@@ -30,16 +30,21 @@ namespace sspn {
 namespace {
 
 // The forward's weighted sums over the neighbours: interior_impl (interior.h) compiled per
-// instruction set.
+// instruction set, at most 32 bytes wide: each neighbour's row is shifted by its dx, so nearly
+// every 64-byte load splits two cache lines, and the AVX-512 build of 64-byte vectors was
+// 8-20% slower than 32-byte ones on an Ice Lake Xeon (1 thread, every scale of the SSPN
+// schedule); at 32 bytes both builds time the same.
+// The backward's passes keep 64 bytes: 5-8% faster there with them.
 template <int Bytes, typename T>
 inline __attribute__((always_inline)) void interior_any(int nb, const T* const* a, const T* const* q, const T* const* s,
                                                         int64_t c0, int64_t c1, T* wsum, T* acc, bool sum) {
+  constexpr int B = Bytes > 32 ? 32 : Bytes;
   if (q) {
-    if (sum) interior_impl<Bytes, T, true, true>(nb, a, q, s, c0, c1, wsum, acc);
-    else interior_impl<Bytes, T, true, false>(nb, a, q, s, c0, c1, wsum, acc);
+    if (sum) interior_impl<B, T, true, true>(nb, a, q, s, c0, c1, wsum, acc);
+    else interior_impl<B, T, true, false>(nb, a, q, s, c0, c1, wsum, acc);
   } else {
-    if (sum) interior_impl<Bytes, T, false, true>(nb, a, q, s, c0, c1, wsum, acc);
-    else interior_impl<Bytes, T, false, false>(nb, a, q, s, c0, c1, wsum, acc);
+    if (sum) interior_impl<B, T, false, true>(nb, a, q, s, c0, c1, wsum, acc);
+    else interior_impl<B, T, false, false>(nb, a, q, s, c0, c1, wsum, acc);
   }
 }
 SSPN_ISA_CLONES(interior,
