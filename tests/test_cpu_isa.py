@@ -11,7 +11,7 @@ import pytest
 import torch
 from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, call, forward_path, make_inputs, tensors
 
-from sspn_ops import dilated_propagate
+from sspn_ops import deformable_propagate, dilated_propagate
 from sspn_ops.backends.cpu.extension import (
     CPU_CAPABILITIES,
     IMPORT_ERROR,
@@ -93,3 +93,39 @@ def test_bad_names_are_refused_with_the_value():
         with pytest.raises(ValueError, match=f"'{name}' is not available"):
             set_cpu_capability(name)
     assert cpu_capability() == before
+
+
+def _deformable_results(H, W, dtype):
+    """deformable_propagate on the cpu backend, 2 steps with sparse input, its output and every
+    gradient; offsets reach well outside the image, and a few are NaN or infinite."""
+    g = torch.Generator().manual_seed(H * 100 + W)
+    x = torch.rand(1, 2, H, W, generator=g, dtype=dtype)
+    aff = torch.rand(1, 9, H, W, generator=g, dtype=dtype) / 9
+    offset = 3 * torch.randn(1, 18, H, W, generator=g, dtype=dtype)
+    flat = offset.view(-1)
+    bad = torch.randperm(flat.numel(), generator=g)[:3]
+    flat[bad] = torch.tensor([float("nan"), float("inf"), -float("inf")], dtype=dtype)
+    sparse = torch.rand(1, 2, H, W, generator=g, dtype=dtype)
+    sw = (torch.rand(1, 1, H, W, generator=g) < 0.2).to(dtype)
+    leaves = [t.requires_grad_() for t in (x, aff, offset, sparse, sw)]
+    out = deformable_propagate(x, aff, offset, iterations=2, sparse=sparse, sparse_weight=sw, backend="cpu")
+    grad = torch.randn(out.shape, generator=g, dtype=dtype)
+    return [out.detach(), *torch.autograd.grad(out, leaves, grad)]
+
+
+# Widths below, at and above each build's lanes (2 to 16), so that the sample table's vector
+# blocks, its narrower blocks and its scalar loop all run.
+@pytest.mark.parametrize("W", [1, 2, 3, 5, 8, 12, 16, 17, 33])
+def test_deformable_every_capability_gives_the_default_ones_bits(W):
+    wider = supported_cpu_capabilities()[1:]
+    if not wider:
+        pytest.skip("this CPU has only the baseline instruction set")
+    for dtype in (torch.float32, torch.float64):
+        with capability("default"):
+            base = _deformable_results(6, W, dtype)
+        for name in wider:
+            with capability(name):
+                other = _deformable_results(6, W, dtype)
+            for i, (a, b) in enumerate(zip(base, other)):
+                assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), f"{name}, {dtype}, W={W}, result {i}"
+                assert torch.equal(a.isnan(), b.isnan())

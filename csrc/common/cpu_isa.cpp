@@ -8,7 +8,12 @@ namespace {
 Isa detect() {
 #if SSPN_ISA_DISPATCH
   __builtin_cpu_init();
-  if (__builtin_cpu_supports("avx512f")) return Isa::Avx512;
+  // The AVX-512 clones use the subsets every AVX-512 server CPU since Skylake has (as
+  // PyTorch's AVX512 capability): without BW/DQ a comparison's mask register cannot become a
+  // vector in one instruction, and GCC scalarised such selects (the deformable table, 2x slower).
+  if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq") &&
+      __builtin_cpu_supports("avx512vl"))
+    return Isa::Avx512;
   if (__builtin_cpu_supports("avx2")) return Isa::Avx2;
 #endif
   return Isa::Base;

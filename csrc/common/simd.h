@@ -51,19 +51,21 @@ inline __attribute__((always_inline)) void store(T* p, const V& v) {
 // forbids contracting a*b+c into one rounding (-ffp-contract=off, setup.py), so all clones
 // give bit-identical results (tests/test_cpu_isa.py). Only in a .cpp, next to the callers.
 #if SSPN_ISA_DISPATCH
-#define SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY)                                 \
-  __attribute__((target("avx512f"))) void NAME##_avx512 PARAMS { BODY<64> ARGS; } \
-  __attribute__((target("avx2"))) void NAME##_avx2 PARAMS { BODY<32> ARGS; }      \
-  void NAME##_base PARAMS { BODY<16> ARGS; }                                      \
-  inline void NAME PARAMS {                                                       \
-    switch (cpu_isa()) {                                                          \
-      case Isa::Avx512:                                                           \
-        return NAME##_avx512 ARGS;                                                \
-      case Isa::Avx2:                                                             \
-        return NAME##_avx2 ARGS;                                                  \
-      default:                                                                    \
-        return NAME##_base ARGS;                                                  \
-    }                                                                             \
+// The subsets cpu_isa.cpp requires before it picks the AVX-512 clones.
+#define SSPN_AVX512_TARGET "avx512f,avx512bw,avx512dq,avx512vl"
+#define SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY)                                          \
+  __attribute__((target(SSPN_AVX512_TARGET))) void NAME##_avx512 PARAMS { BODY<64> ARGS; } \
+  __attribute__((target("avx2"))) void NAME##_avx2 PARAMS { BODY<32> ARGS; }               \
+  void NAME##_base PARAMS { BODY<16> ARGS; }                                               \
+  inline void NAME PARAMS {                                                                \
+    switch (cpu_isa()) {                                                                   \
+      case Isa::Avx512:                                                                    \
+        return NAME##_avx512 ARGS;                                                         \
+      case Isa::Avx2:                                                                      \
+        return NAME##_avx2 ARGS;                                                           \
+      default:                                                                             \
+        return NAME##_base ARGS;                                                           \
+    }                                                                                      \
   }
 #else
 #define SSPN_ISA_CLONES(NAME, PARAMS, ARGS, BODY) \

@@ -5,10 +5,12 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <type_traits>
 #include <vector>
 
 #include "common/parallel_for.h"
 #include "common/reach.h"
+#include "common/simd.h"
 #include "common/workspace.h"
 
 namespace sspn {
@@ -46,15 +48,164 @@ inline int64_t floor_index(T v) {
   return static_cast<T>(t) > v ? t - 1 : t;
 }
 
+// One window position's samples along one image row, vectorised: per column, whether the
+// position is finite (`finite`, W), its fractional parts (ly, lx) and the plane indices of its
+// four corners (-1 outside; `corners`, 4 rows of W) into row buffers. Columns [0, W) with W at
+// least the vector's lanes: a last block overlapping the previous one covers the rest (it
+// writes the same values again). A non-finite position is computed as if it were 0 (no integer
+// is made from it) and flagged.
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void sample_row_blocks(const T* oy, const T* ox, int64_t W, int64_t H, int64_t ry,
+                                                             int64_t wx, T* ly, T* lx, int32_t* corners,
+                                                             int32_t* finite) {
+  using Traits = Vec<T, Bytes>;
+  using V = typename Traits::type;
+  using I = typename Traits::mask;  // index lanes as wide as T's
+  constexpr int L = Traits::lanes;
+  const V lo = V{} + T(-2), hi_y = V{} + static_cast<T>(H + 1), hi_x = V{} + static_cast<T>(W + 1);
+  const V row = V{} + static_cast<T>(ry);
+  const I iota = Traits::iota();
+  using U = typename Vec<std::make_unsigned_t<typename Traits::index>, Bytes>::type;
+  const I Wv = I{} + static_cast<typename Traits::index>(W);
+  const U Hu = reinterpret_cast<U>(I{} + static_cast<typename Traits::index>(H)), Wu = reinterpret_cast<U>(Wv);
+  using I32 = typename Vec<int32_t, 4 * L>::type;  // the table's index type, L lanes
+  for (int64_t c = 0; c < W; c += L) {
+    const int64_t col = std::min<int64_t>(c, W - L);
+    const V colv = __builtin_convertvector(iota + static_cast<typename Traits::index>(col + wx), V);
+    V py = row + load<V>(oy + col);
+    V px = colv + load<V>(ox + col);
+    const I none = I{} - 1, zero = I{};
+    const I ok = (py - py) == V{} ? ((px - px) == V{} ? none : zero) : zero;  // NaN and +-Inf give NaN
+    py = ok != zero ? py : V{};
+    px = ok != zero ? px : V{};
+    // A finite position far outside reads nothing; clamped to just outside, its floor always
+    // converts to an integer (a value beyond the index type's range would not).
+    py = py < lo ? lo : (py > hi_y ? hi_y : py);
+    px = px < lo ? lo : (px > hi_x ? hi_x : px);
+    // floor: truncation, one less where that rounded up.
+    I y0 = __builtin_convertvector(py, I), x0 = __builtin_convertvector(px, I);
+    y0 = __builtin_convertvector(y0, V) > py ? y0 - 1 : y0;
+    x0 = __builtin_convertvector(x0, V) > px ? x0 - 1 : x0;
+    const V fy = __builtin_convertvector(y0, V), fx = __builtin_convertvector(x0, V);
+    store(ly + col, py - fy);
+    store(lx + col, px - fx);
+    // 0 <= i < n as one unsigned comparison (a negative i wraps above n).
+    const U y0u = reinterpret_cast<U>(y0), x0u = reinterpret_cast<U>(x0);
+    const I i00 = y0 * Wv + x0;
+    const I in_x0 = x0u < Wu ? none : zero, in_x1 = x0u + 1 < Wu ? none : zero;
+    // Narrowed to int32: the indices of a plane of < 2^31 pixels, whatever T's width.
+    const I32 c00 = __builtin_convertvector(y0u < Hu ? (in_x0 != zero ? i00 : none) : none, I32);
+    const I32 c01 = __builtin_convertvector(y0u < Hu ? (in_x1 != zero ? i00 + 1 : none) : none, I32);
+    const I32 c10 = __builtin_convertvector(y0u + 1 < Hu ? (in_x0 != zero ? i00 + Wv : none) : none, I32);
+    const I32 c11 = __builtin_convertvector(y0u + 1 < Hu ? (in_x1 != zero ? i00 + Wv + 1 : none) : none, I32);
+    const I32 fin = __builtin_convertvector(ok, I32);
+    store(corners + col, c00);
+    store(corners + W + col, c01);
+    store(corners + 2 * W + col, c10);
+    store(corners + 3 * W + col, c11);
+    store(finite + col, fin);
+  }
+}
+
+// The table's entries of rows [begin, end) of the flattened (B*H) row index: per row and window
+// position, sample_row_blocks into row buffers, then copied into the entries (the table is
+// ordered by pixel, then position, as the steps read it). At most 32-byte vectors: in the
+// AVX-512 build GCC 12 computes these selects of comparisons lane by lane (k-mask to vector),
+// 1.6x slower than the AVX2 build. A row narrower than a vector takes 16-byte ones, one
+// narrower than those the scalar loop, with the same operations per sample.
+template <int Bytes, typename T>
+inline __attribute__((always_inline)) void table_rows(const Dims& D, const T* offset, const int64_t* wy,
+                                                      const int64_t* wx, bool for_backward, T* vals, int32_t* idx,
+                                                      char* nan_rows, int64_t begin, int64_t end) {
+  constexpr int B = Bytes > 32 ? 32 : Bytes;
+  constexpr int L = Vec<T, B>::lanes, L16 = Vec<T, 16>::lanes;
+  thread_local std::vector<T> fr;
+  thread_local std::vector<int32_t> ir;
+  if (fr.size() < static_cast<size_t>(2 * D.W)) fr.resize(2 * D.W);
+  if (ir.size() < static_cast<size_t>(5 * D.W)) ir.resize(5 * D.W);
+  T *ly = fr.data(), *lx = ly + D.W;
+  int32_t *corners = ir.data(), *finite = corners + 4 * D.W;
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / D.H, r = row % D.H;
+    for (int pos = 0; pos < D.kk; ++pos) {
+      const T* oy = offset + (b * 2 * D.kk + 2 * pos) * D.P + r * D.W;
+      const T* ox = oy + D.P;
+      if (D.W >= L) {
+        sample_row_blocks<B>(oy, ox, D.W, D.H, r + wy[pos], wx[pos], ly, lx, corners, finite);
+      } else if (D.W >= L16) {
+        sample_row_blocks<16>(oy, ox, D.W, D.H, r + wy[pos], wx[pos], ly, lx, corners, finite);
+      } else {
+        for (int64_t col = 0; col < D.W; ++col) {
+          T py = static_cast<T>(r + wy[pos]) + oy[col];
+          T px = static_cast<T>(col + wx[pos]) + ox[col];
+          finite[col] = std::isfinite(py) && std::isfinite(px);
+          if (!finite[col]) py = px = T(0);
+          py = std::min(std::max(py, T(-2)), static_cast<T>(D.H + 1));
+          px = std::min(std::max(px, T(-2)), static_cast<T>(D.W + 1));
+          const int64_t y0 = floor_index(py), x0 = floor_index(px);
+          ly[col] = py - static_cast<T>(y0);
+          lx[col] = px - static_cast<T>(x0);
+          for (int a = 0; a < 2; ++a)
+            for (int c = 0; c < 2; ++c) {
+              const int64_t yy = y0 + a, xx = x0 + c;
+              corners[(a * 2 + c) * D.W + col] =
+                  (yy >= 0 && yy < D.H && xx >= 0 && xx < D.W) ? static_cast<int32_t>(yy * D.W + xx) : -1;
+            }
+        }
+      }
+      for (int64_t col = 0; col < D.W; ++col) {
+        const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
+        int32_t* id = idx + 4 * e;
+        if (!finite[col]) {
+          nan_rows[row] = 1;  // each row is one thread's
+          id[0] = for_backward ? -1 : 0;
+          id[1] = id[2] = id[3] = -1;
+          if (for_backward) {
+            vals[2 * e] = vals[2 * e + 1] = T(0);
+          } else {
+            T* w = vals + 4 * e;
+            w[0] = std::numeric_limits<T>::quiet_NaN();
+            w[1] = w[2] = w[3] = T(0);
+          }
+          continue;
+        }
+        for (int i = 0; i < 4; ++i) id[i] = corners[i * D.W + col];
+        const T y = ly[col], x = lx[col];
+        if (for_backward) {
+          vals[2 * e] = y;
+          vals[2 * e + 1] = x;
+        } else {
+          T* w = vals + 4 * e;
+          w[0] = id[0] >= 0 ? (T(1) - y) * (T(1) - x) : T(0);
+          w[1] = id[1] >= 0 ? (T(1) - y) * x : T(0);
+          w[2] = id[2] >= 0 ? y * (T(1) - x) : T(0);
+          w[3] = id[3] >= 0 ? y * x : T(0);
+        }
+      }
+    }
+  }
+}
+
+SSPN_ISA_CLONES(build_table,
+                (const Dims& D, const float* offset, const int64_t* wy, const int64_t* wx, bool for_backward,
+                 float* vals, int32_t* idx, char* nan_rows, int64_t begin, int64_t end),
+                (D, offset, wy, wx, for_backward, vals, idx, nan_rows, begin, end), table_rows)
+SSPN_ISA_CLONES(build_table,
+                (const Dims& D, const double* offset, const int64_t* wy, const int64_t* wx, bool for_backward,
+                 double* vals, int32_t* idx, char* nan_rows, int64_t begin, int64_t end),
+                (D, offset, wy, wx, for_backward, vals, idx, nan_rows, begin, end), table_rows)
+
 // The sample positions do not change from step to step (the offsets are fixed), so they are
 // computed once per call: per (pixel, window position) the four corner indices within the
-// plane (-1 outside) and the fractional parts, from which the weights follow.
+// plane (-1 outside) and, for the backward, the fractional parts, from which the weights and
+// their derivatives follow; for the forward, the four weights themselves (zero at a corner
+// outside), computed once rather than once per step.
 //
 // A sample whose position is NaN or +-Inf (a non-finite offset) is NaN, the contract of
 // docs/design.md, "The op". It is checked here, once per sample and call, never in the step
 // loops, and no index is ever made from it (converting a NaN to an integer is undefined
 // behaviour):
-// - the forward's table gives it NaN fractions and one corner, pixel 0 of the plane, so the
+// - the forward's table gives it one corner, pixel 0 of the plane, with weight NaN, so the
 //   gather computes NaN * plane[0] = NaN with no branch of its own;
 // - the backward's table (for_backward) gives it no corner and zero fractions, so the hot loops
 //   see a sample that reads nothing (no gradient to the state or the offset, as the reference),
@@ -63,15 +214,19 @@ inline int64_t floor_index(T v) {
 template <typename T>
 struct SampleTable {
   int32_t* idx;  // (B*P*kk, 4)
-  T* frac;       // (B*P*kk, 2): ly, lx
+  T* frac;       // (B*P*kk, 2): ly, lx; the backward's table only
+  T* wt;         // (B*P*kk, 4): the corners' weights; the forward's table only
   std::unique_ptr<Workspace> mem;
   std::vector<char> nan_rows;  // per (b, row): whether a sample of that row is NaN
 
   SampleTable(const Dims& D, const T* offset, int num_threads, bool for_backward) : nan_rows(D.B * D.H, 0) {
     const int64_t count = D.B * D.P * D.kk;
-    mem = std::make_unique<Workspace>(count * (4 * sizeof(int32_t) + 2 * sizeof(T)) + 64);
-    frac = static_cast<T*>(mem->data());
-    idx = reinterpret_cast<int32_t*>(frac + 2 * count);
+    const int per_entry = for_backward ? 2 : 4;
+    mem = std::make_unique<Workspace>(count * (4 * sizeof(int32_t) + per_entry * sizeof(T)) + 64);
+    T* vals = static_cast<T*>(mem->data());
+    frac = for_backward ? vals : nullptr;
+    wt = for_backward ? nullptr : vals;
+    idx = reinterpret_cast<int32_t*>(vals + per_entry * count);
     // The window offsets once per call, not per sample: pos / k and pos % k are divisions by a
     // runtime k, which cost more than the rest of an entry on a small image.
     std::vector<int64_t> wy(D.kk), wx(D.kk);
@@ -80,40 +235,7 @@ struct SampleTable {
       wx[pos] = static_cast<int64_t>(pos % D.k - D.k / 2) * D.d;
     }
     parallel_for(D.B * D.H, num_threads, [&](int64_t begin, int64_t end) {
-      for (int64_t row = begin; row < end; ++row) {
-        const int64_t b = row / D.H, r = row % D.H;
-        for (int pos = 0; pos < D.kk; ++pos) {
-          // sample_position, with the offsets' rows of this window position found once.
-          const T* oy = offset + (b * 2 * D.kk + 2 * pos) * D.P + r * D.W;
-          const T* ox = oy + D.P;
-          for (int64_t col = 0; col < D.W; ++col) {
-            T py = static_cast<T>(r + wy[pos]) + oy[col];
-            T px = static_cast<T>(col + wx[pos]) + ox[col];
-            const int64_t e = ((b * D.P) + r * D.W + col) * D.kk + pos;
-            if (!(std::isfinite(py) && std::isfinite(px))) {
-              nan_rows[row] = 1;  // each row is one thread's
-              frac[2 * e] = frac[2 * e + 1] = for_backward ? T(0) : std::numeric_limits<T>::quiet_NaN();
-              idx[4 * e] = for_backward ? -1 : 0;
-              idx[4 * e + 1] = idx[4 * e + 2] = idx[4 * e + 3] = -1;
-              continue;
-            }
-            // A finite position far outside reads nothing; clamped to just outside, its floor
-            // always converts to an integer (a float beyond int64's range would not).
-            py = std::min(std::max(py, T(-2)), static_cast<T>(D.H + 1));
-            px = std::min(std::max(px, T(-2)), static_cast<T>(D.W + 1));
-            const int64_t y0 = floor_index(py), x0 = floor_index(px);
-            const T fy = static_cast<T>(y0), fx = static_cast<T>(x0);
-            frac[2 * e] = py - fy;
-            frac[2 * e + 1] = px - fx;
-            for (int a = 0; a < 2; ++a)
-              for (int c = 0; c < 2; ++c) {
-                const int64_t yy = y0 + a, xx = x0 + c;
-                idx[4 * e + a * 2 + c] =
-                    (yy >= 0 && yy < D.H && xx >= 0 && xx < D.W) ? static_cast<int32_t>(yy * D.W + xx) : -1;
-              }
-          }
-        }
-      }
+      build_table(D, offset, wy.data(), wx.data(), for_backward, vals, idx, nan_rows.data(), begin, end);
     });
   }
 
@@ -132,8 +254,8 @@ struct SampleTable {
     }
   }
 
-  // Weights of the four corners of sample e (zero where the corner is outside; NaN at the one
-  // corner of a NaN sample).
+  // Weights of the four corners of sample e of the backward's table (zero where the corner is
+  // outside), by the same expressions as the forward's table's.
   void weights(int64_t e, T w[4]) const {
     const T ly = frac[2 * e], lx = frac[2 * e + 1];
     const int32_t* id = idx + 4 * e;
@@ -164,9 +286,7 @@ void step_rows(const Dims& D, const SampleTable<T>& tab, const T* aff, const T* 
         T acc = 0;
         for (int pos = 0; pos < D.kk; ++pos) {
           const int64_t e = (b * D.P + pix) * D.kk + pos;
-          T w[4];
-          tab.weights(e, w);
-          acc += aff[(b * D.kk + pos) * D.P + pix] * gather4(plane, tab.idx + 4 * e, w);
+          acc += aff[(b * D.kk + pos) * D.P + pix] * gather4(plane, tab.idx + 4 * e, tab.wt + 4 * e);
         }
         y[(b * D.C + ch) * D.P + pix] = acc;
       }
