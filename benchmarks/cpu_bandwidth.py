@@ -7,8 +7,10 @@ sparse input), forward and forward+backward, and each scale's 8 iterations alone
 forward must move are its planes: per iteration and pixel 8 affinities, confidence, sparse
 input, its weight, the state read and the state written (13 fp32 values), summed over the
 iterations and scales (340 MB at 960x640). They are set against a copy of 256 MB
-(``dst.copy_(src)``, read and write counted) in the same run, on the same threads. The eager
-PyTorch reference's forward and forward+backward, once, give the speed-ups.
+(``dst.copy_(src)``, read and write counted) in the same run, on the same threads: a share
+above 100% means that planes stayed in cache between iterations (the coarse scales fit in L2,
+and the forward fuses iterations over bands of rows). The eager PyTorch reference's forward
+and forward+backward, once, give the speed-ups.
 
 Run on any machine with the extension built (nothing else running):
     python benchmarks/cpu_bandwidth.py [--threads 2] [--repeat 15]
@@ -95,7 +97,7 @@ def main() -> None:
     inputs = WORKLOADS["sspn"].make_inputs(1, args.height, args.width, requires_grad=True)
     sizes = [tuple(a.shape[-2:]) for a in inputs["affinities"]]
     plane_bytes = sum(PLANES * ITERATIONS * h * w * 4 for h, w in sizes)
-    print(f"{machine_description(torch.device('cpu'))}, {args.threads} torch threads ({platform.machine()})")
+    print(f"{machine_description(torch.device('cpu'))} ({platform.machine()})")
     print(f"SSPN schedule B=1 {args.width}x{args.height} fp32: {plane_bytes / 1e6:.0f} MB of planes a forward")
 
     copy = copy_gb_s(args.repeat)

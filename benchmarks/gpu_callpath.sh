@@ -4,7 +4,7 @@
 #   bash benchmarks/gpu_callpath.sh host bench_sspn bench_cspn     # call cost, first call, eager/graph/compiled
 #   bash benchmarks/gpu_callpath.sh tests deformable train_profile # CUDA tests, NLSPN-18, training-step share
 #   bash benchmarks/gpu_callpath.sh tests completion                # CUDA tests, the training-free completion
-#   bash benchmarks/gpu_callpath.sh levels profile hostprof        # per-scale steps and pixel orders, kernels, host
+#   bash benchmarks/gpu_callpath.sh levels profile hostprof        # per-scale steps, kernels, host
 #   bash benchmarks/gpu_callpath.sh ncu ncu_nlspn                  # bandwidth of every kernel (Nsight Compute)
 # Logs under $OUT (one file per stage); each stage has its own time limit so that one slow stage
 # cannot cost the others.
@@ -34,7 +34,7 @@ stage() {  # stage NAME SECONDS COMMAND...
   grep -v -e Warning -e warn -e "^Module" "$OUT/$name.txt" | tail -40
   [ $rc -eq 0 ] || echo "!! $name exited with $rc"
 }
-[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests completion deformable train_profile levels use_pick profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 STAGE... (host bench_sspn bench_cspn tests completion deformable train_profile levels profile hostprof ncu ncu_steps ncu_nlspn)"; exit 2; }
 for name in "$@"; do
   case "$name" in
     host) stage host 120 python3 -m sspn_ops bench --device cuda --host-only ;;
@@ -46,20 +46,8 @@ for name in "$@"; do
     tests) stage tests 300 python3 -m pytest -q tests/test_cuda.py tests/test_fast_path.py -p no:cacheprovider ;;
     deformable) stage deformable 120 python3 benchmarks/deformable_gpu.py --repeat 20 --impls torchvision,torchvision+graph,warp,warp+graph ;;
     train_profile) stage train_profile 90 python3 benchmarks/train_step_profile.py ;;
-    levels) stage levels "${LEVELS_LIMIT:-300}" python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" --pick "$OUT/pick.txt" \
-        --variants "${LEVELS_VARIANTS:-256x4,256x4t32r1,256x4t32r2,256x4t32r4}" ;;
-    # Ships the pixel order the levels stage picked (in this checkout only; commit it by hand):
-    # this run's pick, else the one an earlier call on this machine kept in /tmp.
-    use_pick)
-      src="$OUT/pick.txt"; [ -s "$src" ] || src=/tmp/sspn_pick.txt
-      if [ -s "$src" ] && grep -qE '^[0-9]+ [0-9]+ [0-9]+$' "$src"; then
-        [ "$src" = /tmp/sspn_pick.txt ] || cp "$src" /tmp/sspn_pick.txt
-        read -r tw tr tf < "$src"
-        sed -i "s/^TILE_W = .*/TILE_W = $tw/; s/^TILE_ROWS = .*/TILE_ROWS = $tr/; s/^ROWS_FROM = .*/ROWS_FROM = $tf/" \
-          sspn_ops/backends/warp/dilated_kernels.py
-        { echo "use_pick: from $src"; grep -E "^(TILE_W|TILE_ROWS|ROWS_FROM) =" sspn_ops/backends/warp/dilated_kernels.py; } \
-          | tee "$OUT/use_pick.txt"
-      else echo "!! use_pick: no valid pick (run the levels stage first; $src)"; fi ;;
+    levels) stage levels "${LEVELS_LIMIT:-300}" python3 benchmarks/step_levels.py --backward --json "$OUT/levels.json" \
+        --variants "${LEVELS_VARIANTS:-256x4}" ;;
     # The training-free completion at 640x480: defaults, one pass, CSPN, eager and compiled reference.
     completion) stage completion "${COMPLETION_LIMIT:-300}" python3 benchmarks/completion_speed.py --device cuda ;;
     hostprof) stage hostprof 90 python3 benchmarks/profile_gpu.py --impl warp --mode forward+backward --host ;;

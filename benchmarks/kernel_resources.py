@@ -60,8 +60,6 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for group, ks in groups.items():
             for name, k in ks.items():
-                if name == "order":  # the pixel order the dilated kernels were built for
-                    continue
                 d = Path(tmp) / f"{group}_{name}"
                 wp.compile_aot_module(k.module, arch=args.arch, module_dir=str(d), use_ptx=True)
                 ptx = next(d.glob("*.ptx"))

@@ -10,12 +10,10 @@ confidence, sparse input and its weight) are timed too; (that - forward) / 8 is 
 cost a step, its accumulation and confidence passes included.
 
 Launch variants (threads per block, minimum resident blocks per multiprocessor, which caps the
-registers at 65536 / (threads x blocks), and optionally "tWrR": the pixel order of
-dilated_kernels.TILE_W = W, TILE_ROWS = R, tiles W pixels wide, R pixels per thread) each run in
-a fresh process with its own Warp kernel cache, so that no compiled module is shared between
-variants.
+registers at 65536 / (threads x blocks)) each run in a fresh process with its own Warp kernel
+cache, so that no compiled module is shared between variants.
 
-Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,256x4t32r2,...]
+Run on the GPU machine: python3 benchmarks/step_levels.py [--variants 256x4,128x8,...]
         [--backward] [--compiled]  (also torch.compile of the reference at each scale: four compiles)
 """
 
@@ -28,13 +26,12 @@ import re
 import subprocess
 import sys
 from pathlib import Path
-from typing import Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 LEVELS = [(80, 120, 2), (160, 240, 3), (320, 480, 4), (640, 960, 5)]  # (H, W, dilation)
 PLANES = 13
 REPS, STEPS = 10, 8
-VARIANT = re.compile(r"(\d+)x(\d+)(?:t(\d+)r(\d+))?$")
+VARIANT = re.compile(r"(\d+)x(\d+)$")
 
 
 def level_inputs(H, W, device):
@@ -108,17 +105,16 @@ def copy_GBps() -> float:
 
 
 def child(variant: str, backward: bool) -> None:
-    """One launch variant, in this process: patch the block size, launch bounds and pixel
-    order before any kernel is built, print the rows as JSON."""
+    """One launch variant, in this process: patch the block size and launch bounds before any
+    kernel is built, print the rows as JSON."""
     import warp as wp
 
-    block, blocks, tile_w, rows = (int(v) if v else 0 for v in VARIANT.match(variant).groups())
+    block, blocks = (int(v) for v in VARIANT.match(variant).groups())
     wp.config.kernel_cache_dir = f"/tmp/sspn_warp_cache_{variant}"
     wp.config.quiet = True
     from sspn_ops import dilated_propagate
     from sspn_ops.backends.warp import dilated_kernels as wk
 
-    wk.TILE_W, wk.TILE_ROWS, wk.ROWS_FROM = tile_w, rows or 1, 0  # rows at every scale
     wk.BLOCK = block
     wk.KERNEL = wp.kernel(launch_bounds=(block, blocks), **wk.OPTIONS)
     wk.HEAVY_KERNEL = wp.kernel(launch_bounds=(block, max(1, blocks // 2)), **wk.OPTIONS)
@@ -126,46 +122,16 @@ def child(variant: str, backward: bool) -> None:
     print("ROWS" + json.dumps(rows))
 
 
-def pick(table: dict) -> Optional[tuple[str, int, int, int]]:
-    """The pixel order of the 256x4 variants with the least forward (+backward) time over the 32
-    steps, or None without a 256x4 variant: (description, TILE_W, TILE_ROWS, ROWS_FROM).
-    Candidates: each variant alone, and for a tile width measured with one row a thread, each
-    of its several-rows variants from one scale on (ROWS_FROM that scale's pixels), one row a
-    thread below it."""
-
-    def cost(row):
-        return row["us_per_step"] + row.get("backward_us_per_step", 0.0)
-
-    parsed = {v: [int(g) if g else 0 for g in VARIANT.match(v).groups()] for v in table if v != "compiled"}
-    shipped = {v: (p[2], p[3] or 1) for v, p in parsed.items() if p[:2] == [256, 4]}
-    candidates = [(sum(cost(r) for r in table[v]), v, w, n, 0) for v, (w, n) in shipped.items()]
-    for v, (w, n) in shipped.items():
-        one = next((u for u, (uw, un) in shipped.items() if uw == w and un == 1), None)
-        if w == 0 or n == 1 or one is None:
-            continue
-        for i in range(1, len(table[v])):
-            total = sum(cost(r) for r in table[one][:i]) + sum(cost(r) for r in table[v][i:])
-            first = table[v][i]
-            label = f"{one} below {first['W']}x{first['H']}, {v} from there"
-            candidates.append((total, label, w, n, first["H"] * first["W"]))
-    if not candidates:
-        return None
-    _, label, tile_w, rows, rows_from = min(candidates)
-    return label, tile_w, rows, rows_from
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--variants",
         default="256x4,128x8,512x2,256x8,256x2",
-        help="threads x minimum blocks per multiprocessor [tTILE_WrROWS: tiled pixel order]; "
-        "256x4 (row order) is the shipped launch shape",
+        help="threads x minimum blocks per multiprocessor; 256x4 is the shipped launch shape",
     )
     ap.add_argument("--backward", action="store_true", help="also time forward+backward (8 steps)")
     ap.add_argument("--compiled", action="store_true", help="also torch.compile(reference) at each scale")
     ap.add_argument("--json", help="also write the rows of every variant to this file")
-    ap.add_argument("--pick", help="write the chosen 'TILE_W TILE_ROWS ROWS_FROM' of the 256x4 variants to this file")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -174,10 +140,8 @@ def main() -> int:
     variants = [s for s in args.variants.split(",") if s]
     for v in variants:
         m = VARIANT.match(v)
-        if m is None or any(g is not None and int(g) <= 0 for g in m.groups()):
-            ap.error(f"--variants: {v!r} is not THREADSxBLOCKS[tTILE_WrROWS] (e.g. 256x4 or 256x4t32r2)")
-        if m.group(3) and int(m.group(1)) % int(m.group(3)):
-            ap.error(f"--variants: {v!r}: the tile width must divide the threads per block")
+        if m is None or any(int(g) <= 0 for g in m.groups()):
+            ap.error(f"--variants: {v!r} is not THREADSxBLOCKS (e.g. 256x4)")
     import torch
 
     print(
@@ -208,14 +172,6 @@ def main() -> int:
         print(f"{name:14s}{cells}{sum(r['us_per_step'] for r in rows) * STEPS:15.1f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=1))
-    chosen = pick({k[len("warp ") :]: v for k, v in table.items() if k != "compiled"})
-    if chosen is None:
-        print("no 256x4 variant measured: nothing to pick")
-    else:
-        label, tile_w, rows, rows_from = chosen
-        print(f"least time a 32-step schedule: {label}: TILE_W = {tile_w}, TILE_ROWS = {rows}, ROWS_FROM = {rows_from}")
-        if args.pick:
-            Path(args.pick).write_text(f"{tile_w} {rows} {rows_from}\n")
     if args.backward:
         print("backward, us a step (forward+backward minus forward, over 8 steps)")
         for name, rows in table.items():

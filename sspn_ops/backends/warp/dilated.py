@@ -69,8 +69,6 @@ def _forward(
     else:
         S = x
     spare = empty_c(x) if not save_states and T > 1 else None
-    order = ctx.kernels["order"]
-    rows = order.step_rows(B, H, W)
     K = affinity.shape[1]
 
     def launches(st) -> None:
@@ -81,7 +79,7 @@ def _forward(
             # the capture stream while capturing): inside the call's graph, not one more
             # host-side operation per eager call.
             states[0].copy_(x)
-        step = ctx.recorded("forward_step", order.launch_size(B, H, W, rows))
+        step = ctx.recorded("forward_step", dims)
         step.set(
             x0=x,
             aff=affinity,
@@ -97,7 +95,6 @@ def _forward(
             derived=derived,
             current=current,
             has_conf=has_conf,
-            rows=rows,
         )
         set_step = step.setter("S", "s_slot", "out", "o_slot", "do_blend")
         s_buf, s_slot = S, 0
@@ -151,8 +148,7 @@ def _backward(
     first = FirstCall.start(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = int(sparse is not None)
-    order = ctx.kernels["order"]
-    dims = order.launch_size(B, H, W)
+    dims = B * H * W
     K = affinity.shape[1]
     # hist[t] = dL/dS_{t+1} for t < T-1; dL/dS_T is grad_out itself, read in place (one
     # (B,C,H,W) plane per call less at the peak than a copy, unless grad_out was not contiguous
@@ -164,8 +160,7 @@ def _backward(
 
     def launches(st) -> None:
         ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
-        rows = order.step_rows(B, H, W)
-        step = ctx.recorded("backward_step", order.launch_size(B, H, W, rows))
+        step = ctx.recorded("backward_step", dims)
         step.set(
             wcp=wcp,
             aff=affinity,
@@ -180,7 +175,6 @@ def _backward(
             W=W,
             K=K,
             d=dilation,
-            rows=rows,
         )
         set_step = step.setter("gin", "gin_slot", "gout", "gout_slot", "do_blend")
         for t in range(T - 1, -1, -1):

@@ -16,7 +16,6 @@ buffer of batch-major slots: slot s of batch b starts at ((s*B + b)*C)*H*W.
 # objects, and those of functions defined in kernels() refer to its local dtype.
 
 import functools
-from typing import NamedTuple
 
 import warp as wp
 
@@ -71,73 +70,6 @@ def sources_hi(j: int, off: int, n: int, zeros: int) -> int:
 OPTIONS = dict(module="unique", enable_backward=False, grid_stride=False, module_options={"max_unroll": 64})
 KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **OPTIONS)  # <= 64 registers
 HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)  # <= 128: per-pixel accumulators
-# Pixel order of the gathering kernels (compile-time constants; benchmarks/step_levels.py
-# varies them). TILE_W = 0: pixel tid, row after row, so a block of 256 covers part of one
-# image row and its neighbours d rows up and down are read by other blocks, on other
-# multiprocessors: every gathered value crosses L2 about three times (Nsight Compute: 88 MB
-# of L2 traffic for 32 MB of planes at full resolution). TILE_W > 0: a block covers a tile
-# TILE_W pixels wide (a warp reads one coalesced row segment of it) and
-# BLOCK // TILE_W * TILE_ROWS rows tall, each thread TILE_ROWS pixels of one column (BLOCK //
-# TILE_W rows apart), so that most rows a tile gathers are its own, in its multiprocessor's L1.
-# TILE_W must divide BLOCK. Only the step kernels (launched T times a scale) take several rows
-# a thread, and only on grids of at least ROWS_FROM pixels: a small grid has too few blocks to
-# fill the machine as it is.
-TILE_W = 0
-TILE_ROWS = 1
-ROWS_FROM = 0
-
-
-class PixelOrder(NamedTuple):
-    """The pixel order a set of kernels was built for (the module constants at build time), so
-    that its launches are sized for those kernels even if the constants change later."""
-
-    tile_w: int
-    rows: int
-    rows_from: int
-    block: int
-
-    def step_rows(self, B: int, H: int, W: int) -> int:
-        """Pixels per thread of the step kernels on a (B, H, W) grid."""
-        return self.rows if B * H * W >= self.rows_from else 1  # rows is 1 in row order
-
-    def launch_size(self, B: int, H: int, W: int, rows: int = 1) -> int:
-        """Threads of a launch of a kernel that maps pixels with tile_pixel, `rows` per thread."""
-        if self.tile_w == 0:
-            return B * H * W
-        tall = self.block // self.tile_w * rows
-        return B * -(-W // self.tile_w) * -(-H // tall) * self.block
-
-
-def pixel_order() -> PixelOrder:
-    """The module constants as a PixelOrder, checked: a tile width that does not divide the block
-    would give some pixels two threads (and apply_confidence's in-place product twice)."""
-    if not (TILE_W == 0 or (0 < TILE_W <= BLOCK and BLOCK % TILE_W == 0)) or TILE_ROWS < 1 or ROWS_FROM < 0:
-        raise ValueError(
-            f"dilated_kernels: TILE_W = {TILE_W} must be 0 or divide BLOCK = {BLOCK}, TILE_ROWS = {TILE_ROWS} must "
-            f"be >= 1 and ROWS_FROM = {ROWS_FROM} >= 0"
-        )
-    return PixelOrder(TILE_W, TILE_ROWS if TILE_W > 0 else 1, ROWS_FROM, BLOCK)
-
-
-@wp.func
-def tile_pixel(tid: int, j: int, rows: int, tile_w: int, block: int, H: int, W: int):
-    """Batch index, index within the plane, row, column and validity of the j-th pixel of
-    thread `tid` (see TILE_W; `rows` pixels per thread, tile_w 0 for row order, one pixel)."""
-    if tile_w == 0:
-        b, rem, r, col = pixel_of(tid, H, W)
-        return b, rem, r, col, True
-    ly_n = block // tile_w
-    blk = tid // block
-    lane = tid - blk * block
-    nx = (W + tile_w - 1) // tile_w
-    ny = (H + ly_n * rows - 1) // (ly_n * rows)
-    b = blk // (nx * ny)
-    t = blk - b * nx * ny
-    ty = t // nx
-    ly = lane // tile_w
-    r = ty * ly_n * rows + ly + j * ly_n
-    col = (t - ty * nx) * tile_w + lane - ly * tile_w
-    return b, r * W + col, r, col, r < H and col < W
 
 
 @functools.lru_cache(maxsize=None)
@@ -148,15 +80,13 @@ def kernels(dtype, k: int, zeros: int) -> dict:
     variables become constants in Warp): the neighbour loop is unrolled and the border logic
     of the other padding vanishes. The other options are uniform runtime flags, which cost a
     branch that every thread takes alike; making them constants too multiplied the modules to
-    build (48 configurations) for no measurable gain on an H100. ``"order"`` is the
-    PixelOrder they were built for (not a kernel): launches take their sizes from it.
+    build (48 configurations) for no measurable gain on an H100.
     """
-    order = pixel_order()
-    return {**forward_kernels(dtype, k, zeros, order), **backward_kernels(dtype, k, zeros, order), "order": order}
+    return {**forward_kernels(dtype, k, zeros), **backward_kernels(dtype, k, zeros)}
 
 
 @functools.lru_cache(maxsize=None)
-def forward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
+def forward_kernels(dtype, k: int, zeros: int) -> dict:
     """A step of the forward (``forward_step``) and the blend before the first (``blend``)."""
     kk = k * k
     NB = kk - 1
@@ -253,8 +183,6 @@ def forward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
                 v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
 
-    tile_w, block = order.tile_w, order.block
-
     @KERNEL
     def forward_step(
         S: wp.array(dtype=dtype),
@@ -276,43 +204,39 @@ def forward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        rows: int,
     ):
-        tid = wp.tid()
-        for j in range(rows):
-            b, rem, r, col, valid = tile_pixel(tid, j, rows, tile_w, block, H, W)
-            if valid:
-                forward_pixel(
-                    S,
-                    s_slot,
-                    x0,
-                    aff,
-                    conf,
-                    sparse,
-                    sw,
-                    out,
-                    o_slot,
-                    B,
-                    C,
-                    H,
-                    W,
-                    K,
-                    d,
-                    do_blend,
-                    derived,
-                    current,
-                    has_conf,
-                    b,
-                    rem,
-                    r,
-                    col,
-                )
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
+        forward_pixel(
+            S,
+            s_slot,
+            x0,
+            aff,
+            conf,
+            sparse,
+            sw,
+            out,
+            o_slot,
+            B,
+            C,
+            H,
+            W,
+            K,
+            d,
+            do_blend,
+            derived,
+            current,
+            has_conf,
+            b,
+            rem,
+            r,
+            col,
+        )
 
     return {"blend": blend, "forward_step": forward_step}
 
 
 @functools.lru_cache(maxsize=None)
-def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
+def backward_kernels(dtype, k: int, zeros: int) -> dict:
     """The backward: the centre weights, one gather step per forward step (``backward_step``),
     the sweep over all steps that sums the parameter gradients (``accumulate``), and the
     confidence's gradient and its product into the affinity's (``confidence_grad``,
@@ -323,7 +247,6 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
     centre = kk // 2
     vecN = wp.types.vector(length=NB, dtype=dtype)
     ivecN = wp.types.vector(length=NB, dtype=wp.int32)
-    tile_w, block = order.tile_w, order.block
 
     @KERNEL
     def centre_weight(
@@ -338,9 +261,7 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
         has_conf: int,
     ):
         P = H * W
-        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
-        if not valid:
-            return
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         a_base = b * K * P + rem
         if derived == 0:
             wc_out[b * P + rem] = aff[a_base + centre * P]
@@ -445,36 +366,32 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        rows: int,
     ):
-        tid = wp.tid()
-        for j in range(rows):
-            b, rem, r, col, valid = tile_pixel(tid, j, rows, tile_w, block, H, W)
-            if valid:
-                backward_pixel(
-                    gin,
-                    gin_slot,
-                    wcp,
-                    aff,
-                    conf,
-                    sw,
-                    gout,
-                    gout_slot,
-                    B,
-                    C,
-                    H,
-                    W,
-                    K,
-                    d,
-                    do_blend,
-                    derived,
-                    current,
-                    has_conf,
-                    b,
-                    rem,
-                    r,
-                    col,
-                )
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
+        backward_pixel(
+            gin,
+            gin_slot,
+            wcp,
+            aff,
+            conf,
+            sw,
+            gout,
+            gout_slot,
+            B,
+            C,
+            H,
+            W,
+            K,
+            d,
+            do_blend,
+            derived,
+            current,
+            has_conf,
+            b,
+            rem,
+            r,
+            col,
+        )
 
     @HEAVY_KERNEL
     def accumulate(
@@ -513,9 +430,7 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
         # E_n = G_n - G_c (derived centre). hist slot t holds dL/dS_{t+1} for t < T-1 and
         # grad_out dL/dS_T; states slot t S_t.
         P = H * W
-        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
-        if not valid:
-            return
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         zero = dtype(0.0)
         one = dtype(1.0)
         a_base = b * K * P + rem
@@ -608,9 +523,7 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
         # dL/dq(j) = sum_n sum_{i reads j via n} a_n(i) E_n(i); E is laid out as the affinity
         # (the unscaled grad_affinity accumulate wrote).
         P = H * W
-        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
-        if not valid:
-            return
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         total = dtype(0.0)
         for n in range(NB):
             p = window_pos(n, kk)
@@ -636,9 +549,7 @@ def backward_kernels(dtype, k: int, zeros: int, order: PixelOrder) -> dict:
     ):
         # grad_affinity_n(i) = E_n(i) * q(i + off_n), in place (0 outside with zero padding).
         P = H * W
-        b, rem, r, col, valid = tile_pixel(wp.tid(), 0, 1, tile_w, block, H, W)
-        if not valid:
-            return
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         for n in range(NB):
             p = window_pos(n, kk)
             rr = r + (p // k - half) * d

@@ -68,10 +68,7 @@ class Context:
         mod = importlib.import_module(f".{module}", __package__)
         self.module = mod
         self.kernels = mod.kernels(self.dtype, *config)
-        # The block the kernels were built for, where they say (a cached build outlives a change
-        # of the module's constant).
-        order = self.kernels.get("order")
-        self.block = mod.BLOCK if order is None else order.block
+        self.block = mod.BLOCK
         self.dummy = torch.zeros(1, device=like.device, dtype=like.dtype)
         self.int_dummy = torch.zeros(1, device=like.device, dtype=torch.int32)
         self.key = (str(like.dtype), str(like.device), module, config)
