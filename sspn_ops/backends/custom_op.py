@@ -7,8 +7,10 @@ few options, and a backend that supplies two plain functions,
     forward(*tensors, *options, save_states) -> (out (B,C,H,W), states, or None or (0,) unless saved)
         (tensors contiguous, x not empty, iterations >= 1)
     backward(grad_out, *tensors, states, *options, sparse_grads)
-        -> gradients of the five tensors, absent inputs' as (0,) tensors; the two sparse
-           gradients may be skipped (returned empty) when sparse_grads is False.
+        -> gradients of the five tensors, None for an absent input's; the two sparse
+           gradients may be skipped (None, or computed anyway) when sparse_grads is False.
+           Only the registered backward op turns a None into a (0,) tensor (its schema
+           returns tensors): the eager path allocates nothing it throws away.
 
 :func:`register` turns such a pair into two callable paths that run the same functions:
 
@@ -189,7 +191,8 @@ class BackendOps:
     def backward_kernel(self, grad_out: Tensor, *args) -> tuple:
         """The backward both paths run, on contiguous tensors: recomputes the states when the
         forward saved none. Where nothing propagated (an empty input, no iterations) x's
-        gradient is grad_out and the others are zero, without a kernel."""
+        gradient is grad_out and the others are zero, without a kernel. An absent input's
+        gradient, and the sparse ones without sparse_grads, are None."""
         n = len(self.spec.tensors)
         tensors, states, rest = args[:n], args[n], args[n + 1 :]
         options, sparse_grads = rest[:-1], rest[-1]
@@ -197,10 +200,7 @@ class BackendOps:
         if x.numel() == 0 or _iterations(options) == 0:
             grads = [
                 grad_out.clone(memory_format=torch.contiguous_format),
-                *(
-                    x.new_empty(0) if t is None else torch.zeros_like(t, memory_format=torch.contiguous_format)
-                    for t in tensors[1:]
-                ),
+                *(None if t is None else zeros_c(t) for t in tensors[1:]),
             ]
         else:
             if states is None or states.numel() == 0:
@@ -210,8 +210,7 @@ class BackendOps:
             grads = list(self.backward_impl(grad_out, *contiguous(tensors), states, *options, sparse_grads))
         if not sparse_grads:
             for i in SPARSE:
-                if grads[i].numel():  # a backend that computed them anyway (the C++ kernels)
-                    grads[i] = x.new_empty(0)
+                grads[i] = None  # a backend may have computed them anyway (the C++ kernels)
         return tuple(grads)
 
     def run(self, tensors: Sequence[Optional[Tensor]], options: tuple, path: Optional[str] = None) -> Tensor:
@@ -270,7 +269,8 @@ def register(
         check_like("grad_out", grad_out, x, tuple(x.shape))
         if states.numel():
             check_like("states", states, x, spec.states_shape(x.shape, options))
-        return ops_holder[0].backward_kernel(grad_out, *args)
+        # The schema returns tensors: a fresh (0,) one for each absent gradient.
+        return tuple(x.new_empty(0) if g is None else g for g in ops_holder[0].backward_kernel(grad_out, *args))
 
     def backward_fake(grad_out, *args):
         tensors, sparse_grads = args[:n], args[-1]
@@ -329,11 +329,6 @@ def zeros_c(t: Tensor) -> Tensor:
 
 def empty_like_or_none(t: Optional[Tensor]) -> Optional[Tensor]:
     return None if t is None else empty_c(t)
-
-
-def or_empty(t: Optional[Tensor], like: Tensor) -> Tensor:
-    """The tensor, or an empty (0,) tensor of like's dtype and device for an absent gradient."""
-    return t if t is not None else like.new_empty(0)
 
 
 def contiguous(tensors: Sequence[Optional[Tensor]]) -> list:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_deformable_call
-from ..custom_op import DEFORMABLE, addresses, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DEFORMABLE, addresses, empty_c, empty_like_or_none, register
 from .extension import native, require_extension
 
 
@@ -63,7 +63,7 @@ def _backward(
         inject,
         torch.get_num_threads(),
     )
-    return gx, ga, go, or_empty(gs, x), or_empty(gsw, x)
+    return gx, ga, go, gs, gsw
 
 
 OPS = register(DEFORMABLE, "cpu", _forward, _backward, check_deformable_call, device_types="cpu")

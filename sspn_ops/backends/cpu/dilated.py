@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, register
 from .extension import native, require_extension, workspace_states
 
 
@@ -94,7 +94,7 @@ def _backward(
         inject,
         torch.get_num_threads(),
     )
-    return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+    return gx, ga, gq, gs, gsw
 
 
 OPS = register(DILATED, "cpu", _forward, _backward, check_dilated_call, device_types="cpu")

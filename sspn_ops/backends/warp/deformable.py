@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ...spec.contract import check_deformable_call
-from ..custom_op import DEFORMABLE, empty_c, or_empty, register, zeros_c
+from ..custom_op import DEFORMABLE, empty_c, register, zeros_c
 from .launcher import IMPORT_ERROR, Context, FirstCall, check_int32, context, stream
 
 KERNELS = "deformable_kernels"
@@ -145,7 +145,7 @@ def _backward(
     steps = _steps_gather if torch.are_deterministic_algorithms_enabled() else _steps_scatter
     gx = steps(ctx, stream(x), g, grad_out, x, offset, _mode(sparse, inject), B, C, H, W, T, dilation)
     first.done()
-    return gx, ga, go, or_empty(gs, x), or_empty(gsw, x)
+    return gx, ga, go, gs, gsw
 
 
 def _steps_scatter(ctx, st, a, grad_out, x, offset, mode, B, C, H, W, T, d):

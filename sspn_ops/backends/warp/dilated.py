@@ -16,7 +16,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from ...spec.contract import check_dilated_call
-from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, or_empty, register
+from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, register
 from .launcher import IMPORT_ERROR, FirstCall, check_int32, context, first_call_seconds, run_chain
 
 KERNELS = "dilated_kernels"
@@ -236,7 +236,7 @@ def _backward(
         launches,
     )
     first.done()
-    return gx, ga, or_empty(gq, x), or_empty(gs, x), or_empty(gsw, x)
+    return gx, ga, gq, gs, gsw
 
 
 OPS = register(DILATED, "warp", _forward, _backward, check_dilated_call)
