@@ -112,8 +112,8 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
             i = (b * C + ch) * P + rem
             out[i] = w * sparse[i] + (dtype(1.0) - w) * x[i]
 
-    @wp.func
-    def forward_pixel(
+    @KERNEL
+    def forward_step(
         S: wp.array(dtype=dtype),
         s_slot: int,
         x0: wp.array(dtype=dtype),
@@ -133,11 +133,8 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        b: int,
-        rem: int,
-        r: int,
-        col: int,
     ):
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         # Branch-free: every load uses an in-image (clamped) index and is issued whatever the
         # flags, so that the two dozen loads of a pixel are in flight together; masks select.
         P = H * W
@@ -182,55 +179,6 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
             if do_blend != 0:
                 v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
-
-    @KERNEL
-    def forward_step(
-        S: wp.array(dtype=dtype),
-        s_slot: int,
-        x0: wp.array(dtype=dtype),
-        aff: wp.array(dtype=dtype),
-        conf: wp.array(dtype=dtype),
-        sparse: wp.array(dtype=dtype),
-        sw: wp.array(dtype=dtype),
-        out: wp.array(dtype=dtype),
-        o_slot: int,
-        B: int,
-        C: int,
-        H: int,
-        W: int,
-        K: int,
-        d: int,
-        do_blend: int,
-        derived: int,
-        current: int,
-        has_conf: int,
-    ):
-        b, rem, r, col = pixel_of(wp.tid(), H, W)
-        forward_pixel(
-            S,
-            s_slot,
-            x0,
-            aff,
-            conf,
-            sparse,
-            sw,
-            out,
-            o_slot,
-            B,
-            C,
-            H,
-            W,
-            K,
-            d,
-            do_blend,
-            derived,
-            current,
-            has_conf,
-            b,
-            rem,
-            r,
-            col,
-        )
 
     return {"blend": blend, "forward_step": forward_step}
 
@@ -279,8 +227,8 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
             wsum += wp.where(has_conf != 0, a * q, a)
         wc_out[b * P + rem] = dtype(1.0) - wsum
 
-    @wp.func
-    def backward_pixel(
+    @KERNEL
+    def backward_step(
         gin: wp.array(dtype=dtype),
         gin_slot: int,
         wcp: wp.array(dtype=dtype),
@@ -299,11 +247,8 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         derived: int,
         current: int,
         has_conf: int,
-        b: int,
-        rem: int,
-        r: int,
-        col: int,
     ):
+        b, rem, r, col = pixel_of(wp.tid(), H, W)
         # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
         # h = (1-sw) dL/dS_{t+1} when step t blends.
         P = H * W
@@ -345,53 +290,6 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
             h = wp.where(do_blend != 0, (one - s) * h, h)
             v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
             gout[(gout_slot * B + b) * C * P + ch * P + rem] = v
-
-    @KERNEL
-    def backward_step(
-        gin: wp.array(dtype=dtype),
-        gin_slot: int,
-        wcp: wp.array(dtype=dtype),
-        aff: wp.array(dtype=dtype),
-        conf: wp.array(dtype=dtype),
-        sw: wp.array(dtype=dtype),
-        gout: wp.array(dtype=dtype),
-        gout_slot: int,
-        B: int,
-        C: int,
-        H: int,
-        W: int,
-        K: int,
-        d: int,
-        do_blend: int,
-        derived: int,
-        current: int,
-        has_conf: int,
-    ):
-        b, rem, r, col = pixel_of(wp.tid(), H, W)
-        backward_pixel(
-            gin,
-            gin_slot,
-            wcp,
-            aff,
-            conf,
-            sw,
-            gout,
-            gout_slot,
-            B,
-            C,
-            H,
-            W,
-            K,
-            d,
-            do_blend,
-            derived,
-            current,
-            has_conf,
-            b,
-            rem,
-            r,
-            col,
-        )
 
     @HEAVY_KERNEL
     def accumulate(
