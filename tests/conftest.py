@@ -10,8 +10,10 @@ SHARED = Path(os.environ.get("SSPN_SHARED", Path(__file__).resolve().parents[1].
 
 def pytest_collection_modifyitems(session, config, items):
     """Files holding a test marked slow first, the rest in their collection order: pytest-xdist
-    hands out whole files in this order (--dist loadfile), so the long ones start at once and
-    the short ones fill the gaps, instead of one worker finishing a long file alone at the end."""
+    hands out whole files in this order (--dist loadfile with --no-loadscope-reorder, which
+    scripts/run-tests.sh passes: by default xdist re-sorts files by their number of tests), so
+    the long ones start at once and the short ones fill the gaps, instead of one worker
+    finishing long files alone at the end."""
     slow = {item.path for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.path not in slow)
 
