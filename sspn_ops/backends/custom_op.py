@@ -10,7 +10,7 @@ few options, and a backend that supplies two plain functions,
         -> gradients of the five tensors, None for an absent input's; the two sparse
            gradients may be skipped (None, or computed anyway) when sparse_grads is False.
            Only the registered backward op turns a None into a (0,) tensor (its schema
-           returns tensors): the eager path allocates nothing it throws away.
+           returns tensors): the eager path allocates no placeholders for absent gradients.
 
 :func:`register` turns such a pair into two callable paths that run the same functions:
 
