@@ -19,20 +19,25 @@ Isa detect() {
   return Isa::Base;
 }
 
+}  // namespace
+
 // Detected on first use: reading cpuid once per process, not once per row.
+Isa best_isa() {
+  static const Isa best = detect();
+  return best;
+}
+
+namespace {
+
+// The choice in force: best_isa() until set_isa() narrows it.
 std::atomic<int>& current() {
-  static std::atomic<int> isa{static_cast<int>(detect())};
+  static std::atomic<int> isa{static_cast<int>(best_isa())};
   return isa;
 }
 
 }  // namespace
 
 Isa cpu_isa() { return static_cast<Isa>(current().load(std::memory_order_relaxed)); }
-
-Isa best_isa() {
-  static const Isa best = detect();
-  return best;
-}
 
 bool set_isa(Isa isa) {
   if (static_cast<int>(isa) > static_cast<int>(best_isa())) return false;
