@@ -236,14 +236,14 @@ struct BlockArgs {
   T *G, *gsr, *gw, *gx0;  // scratch rows the block results go to
 };
 
+constexpr int64_t kAhead = 64;  // elements a prefetch runs ahead (4 cache lines of floats)
+
 // Sums over all steps for columns [c0, c1) in blocks of one vector; returns the first column
 // it did not do (the tail is left to the generic path). The blocks store, never add, so the
 // last one may end at c1 and overlap the one before: at small widths that replaces a scalar
 // tail as long as the rest of the row.
 // kNb > 0: exactly kNb usable neighbours, known at compile time, so that a block's sums can
 // stay in registers (the 3x3 window's 8: with a run-time count they lived on the stack).
-constexpr int64_t kAhead = 64;  // elements a prefetch runs ahead (4 cache lines of floats)
-
 template <int Bytes, int kNb, typename T>
 inline __attribute__((always_inline)) int64_t accumulate_blocks(const BlockArgs<T>& A, int64_t c0, int64_t c1) {
   using V = typename Vec<T, Bytes>::type;
