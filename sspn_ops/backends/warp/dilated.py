@@ -17,9 +17,11 @@ from torch import Tensor
 
 from ...spec.contract import check_dilated_call
 from ..custom_op import DILATED, addresses, empty_c, empty_like_or_none, register
+from . import tiles
 from .launcher import IMPORT_ERROR, FirstCall, check_int32, context, first_call_seconds, run_chain
 
 KERNELS = "dilated_kernels"
+TILE_KERNELS = "dilated_tile_kernels"
 
 
 __all__ = ["IMPORT_ERROR", "OPS", "first_call_seconds"]
@@ -55,12 +57,15 @@ def _forward(
     check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)  # before allocating
     out = empty_c(x)
     states = x.new_empty((T, *x.shape)) if save_states else None
-    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
+    zeros = int(padding == "zeros")
+    ctx = context(x, KERNELS, (kernel_size, zeros))
     first = FirstCall.start(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = sparse is not None
     before = has_sparse and inject == "before"
     dims = B * H * W
+    plan = tiles.plan_for(H, W, kernel_size // 2 * dilation, T, x.element_size(), x.is_cuda)
+    launch_steps = _launch_steps(plan, T)
     # The state buffer: saved states are one (T*B,C,H,W) buffer indexed by step.
     if save_states:
         S = states
@@ -68,8 +73,51 @@ def _forward(
         S = empty_c(x)
     else:
         S = x
-    spare = empty_c(x) if not save_states and T > 1 else None
+    spare = empty_c(x) if not save_states and len(launch_steps) > 1 else None
     K = affinity.shape[1]
+
+    def dst_of(li: int, t_last: int) -> tuple:
+        """Where launch `li`, whose last step is t_last, writes: the output, a saved state, or
+        (alternating so that the last launch writes `out` and none writes what it reads) spare."""
+        if t_last == T - 1:
+            return out, 0
+        if save_states:
+            return states, t_last + 1
+        return (out, 0) if (len(launch_steps) - 1 - li) % 2 == 0 else (spare, 0)
+
+    def tile_launches(st) -> None:
+        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw))
+        blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
+        rec = tctx.recorded("forward_steps", blocks, tiled=True)
+        rec.set(
+            x0=x,
+            aff=affinity,
+            conf=confidence,
+            sparse=sparse,
+            sw=sparse_weight,
+            states=states,
+            B=B,
+            C=C,
+            H=H,
+            W=W,
+            K=K,
+            T=T,
+            tiles_y=tiles_y,
+            tiles_x=tiles_x,
+            save=int(save_states),
+            has_sparse=int(has_sparse),
+            inject_after=int(inject == "after"),
+            derived=derived,
+            current=current,
+            has_conf=has_conf,
+        )
+        set_launch = rec.setter("S", "s_slot", "dst", "dst_slot", "t0", "steps")
+        s_buf, s_slot = S, 0
+        for li, (t0, n) in enumerate(launch_steps):
+            dst, slot = dst_of(li, t0 + n - 1)
+            set_launch(s_buf, s_slot, dst, slot, t0, n)
+            rec.launch(st)
+            s_buf, s_slot = dst, slot
 
     def launches(st) -> None:
         if before:
@@ -79,6 +127,9 @@ def _forward(
             # the capture stream while capturing): inside the call's graph, not one more
             # host-side operation per eager call.
             states[0].copy_(x)
+        if plan is not None:
+            tile_launches(st)
+            return
         step = ctx.recorded("forward_step", dims)
         step.set(
             x0=x,
@@ -99,19 +150,31 @@ def _forward(
         set_step = step.setter("S", "s_slot", "out", "o_slot", "do_blend")
         s_buf, s_slot = S, 0
         for t in range(T):
-            if t == T - 1:
-                dst, slot = out, 0
-            elif save_states:
-                dst, slot = states, t + 1
-            else:  # alternate so that the last step writes `out` and no step writes what it reads
-                dst, slot = (out, 0) if (T - 1 - t) % 2 == 0 else (spare, 0)
+            dst, slot = dst_of(t, t)
             set_step(s_buf, s_slot, dst, slot, int(has_sparse and (inject == "after" or t + 1 < T)))
             step.launch(st)
             s_buf, s_slot = dst, slot
 
     run_chain(
         x,
-        ("forward", ctx.key, B, C, H, W, K, T, dilation, derived, current, has_conf, has_sparse, inject, save_states),
+        (
+            "forward",
+            ctx.key,
+            plan,
+            B,
+            C,
+            H,
+            W,
+            K,
+            T,
+            dilation,
+            derived,
+            current,
+            has_conf,
+            has_sparse,
+            inject,
+            save_states,
+        ),
         addresses(x, affinity, confidence, sparse, sparse_weight, out, S, spare),
         launches,
     )
@@ -144,12 +207,14 @@ def _backward(
     gq = empty_like_or_none(confidence)
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
-    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
+    zeros = int(padding == "zeros")
+    ctx = context(x, KERNELS, (kernel_size, zeros))
     first = FirstCall.start(ctx)
     derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
     has_sparse = int(sparse is not None)
     dims = B * H * W
     K = affinity.shape[1]
+    plan = tiles.plan_for(H, W, kernel_size // 2 * dilation, T, x.element_size(), x.is_cuda)
     # hist[t] = dL/dS_{t+1} for t < T-1; dL/dS_T is grad_out itself, read in place (one
     # (B,C,H,W) plane per call less at the peak than a copy, unless grad_out was not contiguous
     # and BackendOps made a contiguous copy). The sweep fills hist from the last step down, and step 0 writes
@@ -158,8 +223,47 @@ def _backward(
     wcp = x.new_empty((B, 1, H, W))
     geometry = dict(H=H, W=W, K=K, d=dilation, derived=derived)
 
+    def tile_steps(st) -> None:
+        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw))
+        blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
+        rec = tctx.recorded("backward_steps", blocks, tiled=True)
+        rec.set(
+            wcp=wcp,
+            aff=affinity,
+            conf=confidence,
+            sw=sparse_weight,
+            hist=hist,
+            gx=gx,
+            B=B,
+            C=C,
+            H=H,
+            W=W,
+            K=K,
+            T=T,
+            tiles_y=tiles_y,
+            tiles_x=tiles_x,
+            has_sparse=has_sparse,
+            inject_after=int(inject == "after"),
+            derived=derived,
+            current=current,
+            has_conf=has_conf,
+        )
+        set_launch = rec.setter("gin", "gin_slot", "t_hi", "steps")
+        for t0, n in reversed(_launch_steps(plan, T)):
+            t_hi = t0 + n - 1
+            gin, gin_slot = (grad_out, 0) if t_hi == T - 1 else (hist, t_hi)
+            set_launch(gin, gin_slot, t_hi, n)
+            rec.launch(st)
+
     def launches(st) -> None:
         ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
+        if plan is not None:
+            tile_steps(st)
+        else:
+            step_launches(st)
+        accumulate(st)
+
+    def step_launches(st) -> None:
         step = ctx.recorded("backward_step", dims)
         step.set(
             wcp=wcp,
@@ -182,6 +286,8 @@ def _backward(
             gout, slot = (gx, 0) if t == 0 else (hist, t - 1)
             set_step(gin, gin_slot, gout, slot, int(has_sparse and (inject == "after" or t + 1 < T)))
             step.launch(st)
+
+    def accumulate(st) -> None:
         ctx.launch(
             "accumulate",
             dims,
@@ -218,6 +324,7 @@ def _backward(
         (
             "backward",
             ctx.key,
+            plan,
             B,
             C,
             H,
@@ -237,6 +344,12 @@ def _backward(
     )
     first.done()
     return gx, ga, gq, gs, gsw
+
+
+def _launch_steps(plan, iterations: int) -> list:
+    """(first step, steps) of each launch: one step each without a plan, else plan.steps each."""
+    n = 1 if plan is None else plan.steps
+    return [(t0, min(n, iterations - t0)) for t0 in range(0, iterations, n)]
 
 
 OPS = register(DILATED, "warp", _forward, _backward, check_dilated_call)

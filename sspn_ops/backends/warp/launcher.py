@@ -74,16 +74,17 @@ class Context:
         self.key = (str(like.dtype), str(like.device), module, config)
         self.is_cuda = like.is_cuda
 
-    def recorded(self, name: str, dims: int) -> "Recorded":
-        """The cached recorded launch of kernel `name` over `dims` threads (this thread's)."""
+    def recorded(self, name: str, dims: int, tiled: bool = False) -> "Recorded":
+        """The cached recorded launch of kernel `name` over `dims` threads, or with `tiled` over
+        `dims` blocks of the module's BLOCK threads (this thread's)."""
         cache = getattr(_LOCAL, "launches", None)
         if cache is None:
             cache = _LOCAL.launches = {}
         kernel = self.kernels[name]
-        key = (kernel, self.device.alias, dims)
+        key = (kernel, self.device.alias, dims, tiled)
         rec = cache.get(key)
         if rec is None:
-            rec = cache[key] = Recorded(self, kernel, dims)
+            rec = cache[key] = Recorded(self, kernel, dims, tiled)
         return rec
 
     def launch(self, name: str, dims: int, stream, **params: Any) -> None:
@@ -132,7 +133,7 @@ def stream(like: Tensor):
 class Recorded:
     """A recorded launch whose parameters are set by name, in place."""
 
-    def __init__(self, ctx: Context, kernel, dims: int):
+    def __init__(self, ctx: Context, kernel, dims: int, tiled: bool = False):
         wp = ctx.wp
         args = kernel.adj.args
         inputs = []
@@ -149,8 +150,16 @@ class Recorded:
             else:
                 inputs.append(0)
                 self.scalars[a.label] = i + 1
-        self.launcher = wp.launch(
-            kernel, dim=dims, inputs=inputs, device=ctx.device, block_dim=ctx.block, record_cmd=True
+        # A tiled launch adds the block's lanes as a trailing dimension (one lane a block on
+        # Warp's CPU device).
+        launch = wp.launch_tiled if tiled else wp.launch
+        self.launcher = launch(
+            kernel,
+            dim=[dims] if tiled else dims,
+            inputs=inputs,
+            device=ctx.device,
+            block_dim=ctx.block,
+            record_cmd=True,
         )
         self.params = self.launcher.params
         self.dummy = ctx.dummy

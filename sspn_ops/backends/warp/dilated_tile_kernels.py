@@ -1,0 +1,285 @@
+"""Staged-tile Warp kernels of dilated propagation: several steps a launch from shared memory.
+
+The maths of dilated_kernels.py (``forward_step``, ``backward_step``), expression for
+expression, so that a result is bit-identical to a chain of those steps; what differs is where
+the gathered values come from. A block owns a TH x TW tile of outputs and stages the state (and
+the confidence) of that tile plus a halo of R = N*(k//2)*d pixels in shared memory; it then runs up
+to N steps there, each step on a region (k//2)*d smaller on every side than the one before, so that the
+last step's region is the tile itself (docs/design.md, "Staged tiles"). A pixel's 8 gathered
+neighbour values are shared-memory reads, not L2 sectors of their own; with N > 1 a coarse
+scale's steps are one launch instead of N. The price: the halo's pixels are loaded and, for
+N > 1, computed by every block that needs them.
+
+Positions of the staged region outside the image are never read: a neighbour's coordinates are
+clamped to the image first (replicate padding) or masked (zero padding), exactly as in the
+one-step kernels. Shapes of shared tiles are compile-time constants in Warp, so the kernels
+are built per (float type, kernel size, padding, N, d, TH, TW), on first use.
+
+On Warp's CPU device a block runs as one lane (``wp.block_dim()`` is 1 there): every loop over a
+block's positions strides by the block's width, so the same code runs serially.
+"""
+# No "from __future__ import annotations": Warp reads the annotations as objects.
+
+import functools
+
+import warp as wp
+
+from .dilated_kernels import OPTIONS, clampi, sources_hi, sources_lo, window_pos
+
+BLOCK = 256
+# 64 registers as the one-step kernels: shared memory, not registers, bounds the blocks per
+# multiprocessor here.
+TILE_KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **OPTIONS)
+
+
+@wp.func
+def tile_origin(blk: int, tiles_y: int, tiles_x: int, TH: int, TW: int):
+    """Batch index and the image coordinates of the top-left output of block `blk`'s tile."""
+    per_b = tiles_y * tiles_x
+    b = blk // per_b
+    rem = blk - b * per_b
+    ty = rem // tiles_x
+    return b, ty * TH, (rem - ty * tiles_x) * TW
+
+
+@wp.func
+def region_position(i: int, lo_r: int, lo_c: int, cols: int):
+    """Tile coordinates of the i-th position of a region whose top-left is (lo_r, lo_c)."""
+    rr = i // cols
+    return lo_r + rr, lo_c + i - rr * cols
+
+
+@functools.lru_cache(maxsize=None)
+def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict:
+    """``forward_steps`` and ``backward_steps`` for one configuration (see the module)."""
+    kk = k * k
+    NB = kk - 1
+    half = k // 2
+    centre = kk // 2
+    reach = half * d  # how far a step reads: the halo shrinks by this much a step
+    R = N * reach
+    LH = TH + 2 * R
+    LW = TW + 2 * R
+    L = LH * LW
+
+    @TILE_KERNEL
+    def forward_steps(
+        S: wp.array(dtype=dtype),
+        s_slot: int,
+        x0: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sparse: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        states: wp.array(dtype=dtype),
+        dst: wp.array(dtype=dtype),
+        dst_slot: int,
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        T: int,
+        t0: int,
+        steps: int,
+        tiles_y: int,
+        tiles_x: int,
+        save: int,
+        has_sparse: int,
+        inject_after: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+    ):
+        # Steps t0 .. t0+steps-1 of forward_step on this block's tile. Step t's output goes to
+        # states slot t+1 when save (every step but the last of the call), and the launch's
+        # last step's to dst slot dst_slot (out, a states slot or a spare plane).
+        blk, lane = wp.tid()
+        nb = wp.block_dim()
+        b, r0, c0 = tile_origin(blk, tiles_y, tiles_x, TH, TW)
+        P = H * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
+        qt = wp.tile_zeros(shape=(LH, LW), dtype=dtype, storage="shared")
+        gr0 = r0 - R  # image coordinates of tile position (0, 0)
+        gc0 = c0 - R
+        chunks = (L + nb - 1) // nb
+        if has_conf != 0:
+            for ci in range(chunks):
+                i = lane + ci * nb
+                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                v = conf[b * P + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
+                wp.tile_scatter_masked(qt, tr, tc, v, i < L)
+        for ch in range(C):
+            plane = (b * C + ch) * P
+            s_base = s_slot * B * C * P + plane
+            for ci in range(chunks):
+                i = lane + ci * nb
+                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                v = S[s_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
+                wp.tile_scatter_masked(tile, 0, tr, tc, v, i < L)
+            for s in range(steps):
+                t = t0 + s
+                src = s % 2
+                margin = R - (steps - 1 - s) * reach  # the step's region: margin positions in from each side
+                rows = LH - 2 * margin
+                cols = LW - 2 * margin
+                n_pos = rows * cols
+                do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
+                last = s + 1 == steps
+                step_chunks = (n_pos + nb - 1) // nb
+                for ci in range(step_chunks):
+                    i = lane + ci * nb
+                    tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
+                    r = gr0 + tr
+                    col = gc0 + tc
+                    ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
+                    v = zero
+                    if ok:
+                        rem = r * W + col
+                        a_base = b * K * P + rem
+                        wsum = zero
+                        acc = zero
+                        for n in range(NB):
+                            p = window_pos(n, kk)
+                            rr = r + (p // k - half) * d
+                            cc = col + (p % k - half) * d
+                            inside = rr >= 0 and rr < H and cc >= 0 and cc < W
+                            lr = clampi(rr, H) - gr0
+                            lc = clampi(cc, W) - gc0
+                            a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
+                            q = wp.where(has_conf != 0, wp.tile_extract(qt, lr, lc), zero)
+                            nv = wp.tile_extract(tile, src, lr, lc)
+                            if wp.static(zeros != 0):
+                                nv = wp.where(inside, nv, zero)
+                                q = wp.where(inside, q, zero)
+                            w = wp.where(has_conf != 0, a * q, a)
+                            wsum += w
+                            acc += w * nv
+                        wc = wp.where(derived != 0, one - wsum, aff[a_base + centre * P])
+                        y = zero
+                        if current != 0:
+                            y = wp.tile_extract(tile, src, tr, tc)
+                        else:
+                            y = x0[plane + rem]
+                        v = wc * y + acc
+                        if do_blend:
+                            wsw = sw[b * P + rem]
+                            v = wsw * sparse[plane + rem] + (one - wsw) * v
+                        inner = tr >= R and tr < R + TH and tc >= R and tc < R + TW
+                        if inner:
+                            if last:
+                                dst[dst_slot * B * C * P + plane + rem] = v
+                            elif save != 0:
+                                states[(t + 1) * B * C * P + plane + rem] = v
+                    wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+
+    @TILE_KERNEL
+    def backward_steps(
+        gin: wp.array(dtype=dtype),
+        gin_slot: int,
+        wcp: wp.array(dtype=dtype),
+        aff: wp.array(dtype=dtype),
+        conf: wp.array(dtype=dtype),
+        sw: wp.array(dtype=dtype),
+        hist: wp.array(dtype=dtype),
+        gx: wp.array(dtype=dtype),
+        B: int,
+        C: int,
+        H: int,
+        W: int,
+        K: int,
+        T: int,
+        t_hi: int,
+        steps: int,
+        tiles_y: int,
+        tiles_x: int,
+        has_sparse: int,
+        inject_after: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+    ):
+        # Backward steps t_hi, t_hi-1, ..., t_hi-steps+1 of backward_step on this block's tile:
+        # step t reads dL/dS_{t+1} (gin slot gin_slot for the first) and writes dL/dS_t to hist
+        # slot t-1, or to gx for t = 0.
+        blk, lane = wp.tid()
+        nb = wp.block_dim()
+        b, r0, c0 = tile_origin(blk, tiles_y, tiles_x, TH, TW)
+        P = H * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
+        gr0 = r0 - R
+        gc0 = c0 - R
+        chunks = (L + nb - 1) // nb
+        a_b = b * K * P
+        sw_b = b * P * has_sparse  # no sparse input: sparse_weight may be a dummy
+        for ch in range(C):
+            plane = (b * C + ch) * P
+            g_base = gin_slot * B * C * P + plane
+            for ci in range(chunks):
+                i = lane + ci * nb
+                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                v = gin[g_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
+                wp.tile_scatter_masked(tile, 0, tr, tc, v, i < L)
+            for s in range(steps):
+                t = t_hi - s
+                src = s % 2
+                margin = R - (steps - 1 - s) * reach
+                rows = LH - 2 * margin
+                cols = LW - 2 * margin
+                n_pos = rows * cols
+                do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
+                blend_i = wp.where(do_blend, 1, 0)
+                step_chunks = (n_pos + nb - 1) // nb
+                for ci in range(step_chunks):
+                    i = lane + ci * nb
+                    tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
+                    r = gr0 + tr
+                    col = gc0 + tc
+                    ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
+                    v = zero
+                    if ok:
+                        rem = r * W + col
+                        total = zero
+                        for n in range(NB):
+                            p = window_pos(n, kk)
+                            dy = (p // k - half) * d
+                            dx = (p % k - half) * d
+                            a_ch = n + (1 - derived) * (p - n)
+                            if wp.static(zeros != 0):
+                                ri = r - dy
+                                ci2 = col - dx
+                                inside = ri >= 0 and ri < H and ci2 >= 0 and ci2 < W
+                                cr = clampi(ri, H)
+                                cc = clampi(ci2, W)
+                                src_px = cr * W + cc
+                                h = wp.tile_extract(tile, src, cr - gr0, cc - gc0)
+                                sv = sw[(sw_b + src_px) * blend_i]
+                                h = wp.where(do_blend, (one - sv) * h, h)
+                                total += wp.where(inside, aff[a_b + a_ch * P + src_px] * h, zero)
+                            else:
+                                for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
+                                    for cj in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+                                        src_px = ri * W + cj
+                                        h = wp.tile_extract(tile, src, ri - gr0, cj - gc0)
+                                        if do_blend:
+                                            h = (one - sw[b * P + src_px]) * h
+                                        total += aff[a_b + a_ch * P + src_px] * h
+                        q = conf[(b * P + rem) * has_conf]
+                        v = wp.where(has_conf != 0, q * total, total)
+                        h = wp.tile_extract(tile, src, tr, tc)
+                        sv = sw[(sw_b + rem) * blend_i]
+                        h = wp.where(do_blend, (one - sv) * h, h)
+                        v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
+                        inner = tr >= R and tr < R + TH and tc >= R and tc < R + TW
+                        if inner:
+                            if t == 0:
+                                gx[plane + rem] = v
+                            else:
+                                hist[(t - 1) * B * C * P + plane + rem] = v
+                    wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+
+    return {"forward_steps": forward_steps, "backward_steps": backward_steps}
