@@ -173,7 +173,8 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                                 dst[dst_slot * B * C * P + plane + rem] = v
                             elif save != 0:
                                 states[(t + 1) * B * C * P + plane + rem] = v
-                    wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+                    if not last:  # uniform across the block: no barrier is skipped by some lanes only
+                        wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
 
     @TILE_KERNEL
     def backward_steps(
@@ -233,6 +234,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                 n_pos = rows * cols
                 do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 blend_i = wp.where(do_blend, 1, 0)
+                last = s + 1 == steps
                 step_chunks = (n_pos + nb - 1) // nb
                 for ci in range(step_chunks):
                     i = lane + ci * nb
@@ -280,6 +282,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                                 gx[plane + rem] = v
                             else:
                                 hist[(t - 1) * B * C * P + plane + rem] = v
-                    wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+                    if not last:  # uniform across the block: no barrier is skipped by some lanes only
+                        wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
 
     return {"forward_steps": forward_steps, "backward_steps": backward_steps}

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-import threading
 from dataclasses import dataclass
-from typing import Iterator, Optional, Union
+from typing import Callable, Iterator, Optional, Union
 
 #: Shared memory a block may take without opting in to more (bytes, every CUDA card).
 SHARED_BYTES = 48 * 1024
@@ -52,7 +51,9 @@ class TilePlan:
         return batch * ty * tx, ty, tx
 
 
-_FORCED = threading.local()
+Forced = Union[TilePlan, str, Callable[[int, int], Optional[TilePlan]], None]
+# Process-wide, not per thread: a CUDA backward runs on autograd's device thread.
+_FORCED: list = [None]
 
 
 def mode() -> str:
@@ -73,7 +74,9 @@ def plan_for(height: int, width: int, reach: int, iterations: int, itemsize: int
     tiles. Warp's CPU device keeps the one-step kernels unless a plan is forced (they are its
     faster path and the tests' reference there).
     """
-    forced = getattr(_FORCED, "plan", None)
+    forced = _FORCED[0]
+    if callable(forced):
+        return forced(height, width)
     if forced is not None:
         return None if forced == "off" else forced
     if not is_cuda or mode() == "off":
@@ -89,14 +92,15 @@ def plan_for(height: int, width: int, reach: int, iterations: int, itemsize: int
 
 
 @contextlib.contextmanager
-def use(plan: Union[TilePlan, str, None]) -> Iterator[None]:
-    """Within the block, every call on this thread takes `plan` (a TilePlan, or ``"off"`` for the
-    one-step kernels; None restores the automatic choice)."""
-    if plan is not None and plan != "off" and not isinstance(plan, TilePlan):
-        raise TypeError(f"plan must be a TilePlan, 'off' or None, got {plan!r}")
-    before = getattr(_FORCED, "plan", None)
-    _FORCED.plan = plan
+def use(plan: Forced) -> Iterator[None]:
+    """Within the block, every call in this process takes `plan`: a TilePlan, ``"off"`` for the
+    one-step kernels, a function of (height, width) returning either (a plan per grid), or None
+    for the automatic choice. Not for concurrent threads that want different plans."""
+    if plan is not None and plan != "off" and not isinstance(plan, TilePlan) and not callable(plan):
+        raise TypeError(f"plan must be a TilePlan, 'off', a function of (height, width) or None, got {plan!r}")
+    before = _FORCED[0]
+    _FORCED[0] = plan
     try:
         yield
     finally:
-        _FORCED.plan = before
+        _FORCED[0] = before
