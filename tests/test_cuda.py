@@ -119,6 +119,32 @@ def test_half_precision_within_same_dtype_reference_error(backend, dtype):
     assert (out.float() - exact).abs().max() <= (same.float() - exact).abs().max() + torch.finfo(dtype).eps
 
 
+_TILE_CASES = [
+    (FUSED_CASES[1], (3, 8, 8)),  # several tiles a side, replicate padding, 3 channels
+    (Case(channels=2, dilation=2, iterations=5, height=33, width=45), (2, 4, 5)),
+    (Case(batch=1, height=200, width=300, dilation=5, iterations=3), (1, 32, 32)),
+    (Case(batch=1, height=80, width=120, dilation=2, iterations=8, inject="before"), (8, 16, 16)),
+]
+
+
+@pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
+@pytest.mark.parametrize("case,plan", _TILE_CASES, ids=[f"{c.id}-N{p[0]}_{p[1]}x{p[2]}" for c, p in _TILE_CASES])
+def test_warp_tiles_match_one_step_kernels_on_cuda(case, plan):
+    """The staged-tile kernels (backends/warp/tiles.py) against the one-step kernels, forward and
+    every gradient, float64."""
+    from sspn_ops.backends.warp import tiles
+
+    inputs = make_inputs(case, device="cuda", requires_grad=True)
+    results = []
+    for p in ("off", tiles.TilePlan(*plan)):
+        with tiles.use(p):
+            out = call(dilated_propagate, inputs, case, backend="warp")
+            g = torch.ones_like(out)
+            results.append([out, *torch.autograd.grad(out, tensors(inputs), g)])
+    for want, got in zip(*results):
+        torch.testing.assert_close(got, want, rtol=1e-13, atol=1e-13)
+
+
 @pytest.mark.skipif("warp" not in GPU_BACKENDS, reason="warp backend unavailable")
 @pytest.mark.parametrize("shape", [(1, 1, 700, 1000), (2, 3, 61, 47)])
 def test_warp_matches_reference_on_a_large_and_an_odd_image(shape):

@@ -86,7 +86,7 @@ def _forward(
         return (out, 0) if (len(launch_steps) - 1 - li) % 2 == 0 else (spare, 0)
 
     def tile_launches(st) -> None:
-        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw))
+        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw, int(x.is_cuda)))
         blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
         rec = tctx.recorded("forward_steps", blocks, tiled=True)
         rec.set(
@@ -224,7 +224,7 @@ def _backward(
     geometry = dict(H=H, W=W, K=K, d=dilation, derived=derived)
 
     def tile_steps(st) -> None:
-        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw))
+        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw, int(x.is_cuda)))
         blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
         rec = tctx.recorded("backward_steps", blocks, tiled=True)
         rec.set(

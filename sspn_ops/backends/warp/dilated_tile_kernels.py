@@ -13,7 +13,7 @@ N > 1, computed by every block that needs them.
 Positions of the staged region outside the image are never read: a neighbour's coordinates are
 clamped to the image first (replicate padding) or masked (zero padding), exactly as in the
 one-step kernels. Shapes of shared tiles are compile-time constants in Warp, so the kernels
-are built per (float type, kernel size, padding, N, d, TH, TW), on first use.
+are built per (float type, kernel size, padding, N, d, TH, TW, CUDA or not), on first use.
 
 On Warp's CPU device a block runs as one lane (``wp.block_dim()`` is 1 there): every loop over a
 block's positions strides by the block's width, so the same code runs serially.
@@ -30,6 +30,13 @@ BLOCK = 256
 # 64 registers as the one-step kernels: shared memory, not registers, bounds the blocks per
 # multiprocessor here.
 TILE_KERNEL = wp.kernel(launch_bounds=(BLOCK, 4), **OPTIONS)
+# Every per-thread write to a shared tile (wp.tile_scatter_masked) ends in a block barrier, so a
+# thread loads or computes this many positions (unrolled, their global loads in flight together)
+# before it writes them: one loop turn a write each made every load wait for a barrier, and the
+# staged kernels ran 1.5-3x slower than the one-step ones (H100). On Warp's CPU device, 2 and 2:
+# the grouping is exercised, the results are the same (each position's arithmetic does not
+# change), and the modules build in half the time.
+IN_FLIGHT = {True: (8, 4), False: (2, 2)}  # on CUDA: (loads, positions)
 
 
 @wp.func
@@ -50,8 +57,9 @@ def region_position(i: int, lo_r: int, lo_c: int, cols: int):
 
 
 @functools.lru_cache(maxsize=None)
-def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict:
-    """``forward_steps`` and ``backward_steps`` for one configuration (see the module)."""
+def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: int) -> dict:
+    """``forward_steps`` and ``backward_steps`` for one configuration (see the module); `cuda`
+    picks the positions in flight (:data:`IN_FLIGHT`)."""
     kk = k * k
     NB = kk - 1
     half = k // 2
@@ -61,6 +69,10 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
     LH = TH + 2 * R
     LW = TW + 2 * R
     L = LH * LW
+    UL, UC = IN_FLIGHT[bool(cuda)]
+    vecL = wp.types.vector(length=UL, dtype=dtype)
+    vecC = wp.types.vector(length=UC, dtype=dtype)
+    ivecC = wp.types.vector(length=UC, dtype=wp.int32)
 
     @TILE_KERNEL
     def forward_steps(
@@ -104,40 +116,48 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
         qt = wp.tile_zeros(shape=(LH, LW), dtype=dtype, storage="shared")
         gr0 = r0 - R  # image coordinates of tile position (0, 0)
         gc0 = c0 - R
-        chunks = (L + nb - 1) // nb
-        if has_conf != 0:
-            for ci in range(chunks):
-                i = lane + ci * nb
-                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
-                v = conf[b * P + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
-                wp.tile_scatter_masked(qt, tr, tc, v, i < L)
+        load_groups = (L + nb * UL - 1) // (nb * UL)
         for ch in range(C):
             plane = (b * C + ch) * P
             s_base = s_slot * B * C * P + plane
-            for ci in range(chunks):
-                i = lane + ci * nb
-                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
-                v = S[s_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
-                wp.tile_scatter_masked(tile, 0, tr, tc, v, i < L)
+            load_q = has_conf != 0 and ch == 0  # the confidence once, with the first channel
+            for g in range(load_groups):
+                sv = vecL()
+                qv = vecL()
+                for u in range(UL):
+                    tr, tc = region_position(wp.min(lane + (g * UL + u) * nb, L - 1), 0, 0, LW)
+                    px = clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)
+                    sv[u] = S[s_base + px]
+                    if load_q:
+                        qv[u] = conf[b * P + px]
+                for u in range(UL):
+                    i = lane + (g * UL + u) * nb
+                    tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                    wp.tile_scatter_masked(tile, 0, tr, tc, sv[u], i < L)
+                    if load_q:
+                        wp.tile_scatter_masked(qt, tr, tc, qv[u], i < L)
             for s in range(steps):
                 t = t0 + s
                 src = s % 2
-                margin = R - (steps - 1 - s) * reach  # the step's region: margin positions in from each side
-                rows = LH - 2 * margin
+                margin = R - (steps - 1 - s) * reach  # the step's region: this far in from each side
                 cols = LW - 2 * margin
-                n_pos = rows * cols
+                n_pos = (LH - 2 * margin) * cols
                 do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 last = s + 1 == steps
-                step_chunks = (n_pos + nb - 1) // nb
-                for ci in range(step_chunks):
-                    i = lane + ci * nb
-                    tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
-                    r = gr0 + tr
-                    col = gc0 + tc
-                    ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
-                    v = zero
-                    if ok:
-                        rem = r * W + col
+                for g in range((n_pos + nb * UC - 1) // (nb * UC)):
+                    vals = vecC()
+                    trs = ivecC()
+                    tcs = ivecC()
+                    oks = ivecC()
+                    for u in range(UC):
+                        # Branch-free: positions outside the image or past the region compute
+                        # from clamped indices and are neither stored nor staged.
+                        i = lane + (g * UC + u) * nb
+                        tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
+                        r = gr0 + tr
+                        col = gc0 + tc
+                        ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
+                        rem = clampi(r, H) * W + clampi(col, W)
                         a_base = b * K * P + rem
                         wsum = zero
                         acc = zero
@@ -149,7 +169,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                             lr = clampi(rr, H) - gr0
                             lc = clampi(cc, W) - gc0
                             a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
-                            q = wp.where(has_conf != 0, wp.tile_extract(qt, lr, lc), zero)
+                            q = wp.tile_extract(qt, lr, lc)
                             nv = wp.tile_extract(tile, src, lr, lc)
                             if wp.static(zeros != 0):
                                 nv = wp.where(inside, nv, zero)
@@ -167,14 +187,20 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                         if do_blend:
                             wsw = sw[b * P + rem]
                             v = wsw * sparse[plane + rem] + (one - wsw) * v
-                        inner = tr >= R and tr < R + TH and tc >= R and tc < R + TW
-                        if inner:
+                        if ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW:  # this block's own
                             if last:
                                 dst[dst_slot * B * C * P + plane + rem] = v
                             elif save != 0:
                                 states[(t + 1) * B * C * P + plane + rem] = v
-                    if not last:  # uniform across the block: no barrier is skipped by some lanes only
-                        wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+                        vals[u] = v
+                        trs[u] = tr
+                        tcs[u] = tc
+                        oks[u] = wp.where(ok, 1, 0)
+                    # Uniform across the block, so no lane skips a barrier the others take; the
+                    # last step of the last channel stages nothing (nothing reads it).
+                    if not last or ch + 1 < C:
+                        for u in range(UC):
+                            wp.tile_scatter_masked(tile, 1 - src, trs[u], tcs[u], vals[u], oks[u] != 0)
 
     @TILE_KERNEL
     def backward_steps(
@@ -214,37 +240,42 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
         tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
         gr0 = r0 - R
         gc0 = c0 - R
-        chunks = (L + nb - 1) // nb
+        load_groups = (L + nb * UL - 1) // (nb * UL)
         a_b = b * K * P
         sw_b = b * P * has_sparse  # no sparse input: sparse_weight may be a dummy
         for ch in range(C):
             plane = (b * C + ch) * P
             g_base = gin_slot * B * C * P + plane
-            for ci in range(chunks):
-                i = lane + ci * nb
-                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
-                v = gin[g_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
-                wp.tile_scatter_masked(tile, 0, tr, tc, v, i < L)
+            for g in range(load_groups):
+                gv = vecL()
+                for u in range(UL):
+                    tr, tc = region_position(wp.min(lane + (g * UL + u) * nb, L - 1), 0, 0, LW)
+                    gv[u] = gin[g_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
+                for u in range(UL):
+                    i = lane + (g * UL + u) * nb
+                    tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                    wp.tile_scatter_masked(tile, 0, tr, tc, gv[u], i < L)
             for s in range(steps):
                 t = t_hi - s
                 src = s % 2
                 margin = R - (steps - 1 - s) * reach
-                rows = LH - 2 * margin
                 cols = LW - 2 * margin
-                n_pos = rows * cols
+                n_pos = (LH - 2 * margin) * cols
                 do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 blend_i = wp.where(do_blend, 1, 0)
                 last = s + 1 == steps
-                step_chunks = (n_pos + nb - 1) // nb
-                for ci in range(step_chunks):
-                    i = lane + ci * nb
-                    tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
-                    r = gr0 + tr
-                    col = gc0 + tc
-                    ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
-                    v = zero
-                    if ok:
-                        rem = r * W + col
+                for g in range((n_pos + nb * UC - 1) // (nb * UC)):
+                    vals = vecC()
+                    trs = ivecC()
+                    tcs = ivecC()
+                    oks = ivecC()
+                    for u in range(UC):
+                        i = lane + (g * UC + u) * nb
+                        tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
+                        r = gr0 + tr
+                        col = gc0 + tc
+                        ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
+                        rem = clampi(r, H) * W + clampi(col, W)
                         total = zero
                         for n in range(NB):
                             p = window_pos(n, kk)
@@ -253,10 +284,10 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                             a_ch = n + (1 - derived) * (p - n)
                             if wp.static(zeros != 0):
                                 ri = r - dy
-                                ci2 = col - dx
-                                inside = ri >= 0 and ri < H and ci2 >= 0 and ci2 < W
+                                cj = col - dx
+                                inside = ri >= 0 and ri < H and cj >= 0 and cj < W
                                 cr = clampi(ri, H)
-                                cc = clampi(ci2, W)
+                                cc = clampi(cj, W)
                                 src_px = cr * W + cc
                                 h = wp.tile_extract(tile, src, cr - gr0, cc - gc0)
                                 sv = sw[(sw_b + src_px) * blend_i]
@@ -276,13 +307,17 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int) -> dict
                         sv = sw[(sw_b + rem) * blend_i]
                         h = wp.where(do_blend, (one - sv) * h, h)
                         v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
-                        inner = tr >= R and tr < R + TH and tc >= R and tc < R + TW
-                        if inner:
+                        if ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW:
                             if t == 0:
                                 gx[plane + rem] = v
                             else:
                                 hist[(t - 1) * B * C * P + plane + rem] = v
-                    if not last:  # uniform across the block: no barrier is skipped by some lanes only
-                        wp.tile_scatter_masked(tile, 1 - src, tr, tc, v, ok)
+                        vals[u] = v
+                        trs[u] = tr
+                        tcs[u] = tc
+                        oks[u] = wp.where(ok, 1, 0)
+                    if not last or ch + 1 < C:
+                        for u in range(UC):
+                            wp.tile_scatter_masked(tile, 1 - src, trs[u], tcs[u], vals[u], oks[u] != 0)
 
     return {"forward_steps": forward_steps, "backward_steps": backward_steps}
