@@ -6,7 +6,8 @@ steps are captured 10 times into one CUDA graph and replayed (benchmarks/step_le
 method): a step's forward time, and its backward (forward+backward minus forward, over 8), for
 the one-step kernels ("off") and every candidate plan (N steps a launch, tile rows x columns).
 Then the SSPN workload of ``sspn-ops bench`` (eager and as one CUDA graph, forward and
-forward+backward) under the one-step kernels, the automatic plans and the per-scale best.
+forward+backward) under the one-step kernels, the automatic plans of SSPN_WARP_TILES=on and the
+per-scale best.
 
 Run on the GPU machine: python3 benchmarks/tile_plans.py [--json FILE]
 """
@@ -61,6 +62,10 @@ def time_level(H: int, W: int, d: int, plan) -> dict:
 
 
 def sspn_rows(policy, name: str, repeat: int) -> list[str]:
+    """The SSPN workload's rows under `policy` (a tiles.use argument; None with name "on": the
+    automatic plans of SSPN_WARP_TILES=on)."""
+    import os
+
     import torch
 
     from sspn_ops.backends.warp import tiles
@@ -69,12 +74,18 @@ def sspn_rows(policy, name: str, repeat: int) -> list[str]:
     device = torch.device("cuda")
     wl = WORKLOADS["sspn"]
     rows = []
+    before = os.environ.get("SSPN_WARP_TILES")
+    os.environ["SSPN_WARP_TILES"] = "on" if name == "on" else "off"
     with tiles.use(policy):
         for mode in ("forward", "forward+backward"):
             inputs = wl.make_inputs(1, 640, 960, device=device, requires_grad=mode != "forward")
             for impl in ("warp", "warp+graph"):
                 ms = statistics.median(wall_times(make_step(wl, impl, mode, inputs, device), device, repeat, 5))
                 rows.append(f"{name:10s} {mode:18s} {impl:12s} {ms:8.3f} ms")
+    if before is None:
+        os.environ.pop("SSPN_WARP_TILES")
+    else:
+        os.environ["SSPN_WARP_TILES"] = before
     return rows
 
 
@@ -109,7 +120,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=1))
     print("== SSPN workload, B=1 960x640 fp32, median of", args.repeat)
-    lines = sspn_rows("off", "off", args.repeat) + sspn_rows(None, "auto", args.repeat)
+    lines = sspn_rows("off", "off", args.repeat) + sspn_rows(None, "on", args.repeat)
     lines += sspn_rows(lambda h, w: best.get((h, w)), "best", args.repeat)
     print("\n".join(lines))
     return 0

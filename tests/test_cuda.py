@@ -120,7 +120,7 @@ def test_half_precision_within_same_dtype_reference_error(backend, dtype):
 
 
 _TILE_CASES = [
-    (FUSED_CASES[1], (3, 8, 8)),  # several tiles a side, replicate padding, 3 channels
+    (FUSED_CASES[1], (3, 8, 8)),  # several tiles a side, replicate padding, 2 channels, 3 images
     (Case(channels=2, dilation=2, iterations=5, height=33, width=45), (2, 4, 5)),
     (Case(batch=1, height=200, width=300, dilation=5, iterations=3), (1, 32, 32)),
     (Case(batch=1, height=80, width=120, dilation=2, iterations=8, inject="before"), (8, 16, 16)),

@@ -56,7 +56,10 @@ def test_tiles_match_the_reference():
     torch.testing.assert_close(got, call(reference.dilated_propagate, inputs, case), rtol=1e-12, atol=1e-12)
 
 
-def test_automatic_plans():
+def test_automatic_plans(monkeypatch):
+    monkeypatch.delenv("SSPN_WARP_TILES", raising=False)
+    assert tiles.plan_for(80, 120, 2, 8, 4, is_cuda=True) is None  # off unless asked for
+    monkeypatch.setenv("SSPN_WARP_TILES", "on")
     coarse = tiles.plan_for(80, 120, 2, 8, 4, is_cuda=True)
     assert coarse == TilePlan(8, 16, 16)
     assert coarse.shared_bytes(2, 4) <= tiles.SHARED_BYTES
@@ -79,7 +82,7 @@ def test_mode_switch(monkeypatch):
     monkeypatch.setenv("SSPN_WARP_TILES", "off")
     assert tiles.plan_for(80, 120, 2, 8, 4, is_cuda=True) is None
     monkeypatch.setenv("SSPN_WARP_TILES", "sometimes")
-    with pytest.raises(ValueError, match=r"SSPN_WARP_TILES must be one of \('auto', 'off'\), got 'sometimes'"):
+    with pytest.raises(ValueError, match=r"SSPN_WARP_TILES must be one of \('off', 'on'\), got 'sometimes'"):
         tiles.plan_for(80, 120, 2, 8, 4, is_cuda=True)
 
 

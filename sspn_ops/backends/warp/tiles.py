@@ -4,9 +4,16 @@ The one place that decides between the one-step kernels (dilated_kernels.py: a l
 every gather from L1/L2) and the staged-tile kernels (dilated_tile_kernels.py: a block's tile
 and its halo in shared memory, up to N steps a launch). A :class:`TilePlan` says how many steps a
 launch runs and the tile of outputs a block owns. :func:`plan_for` returns the plan of a call,
-or None for the one-step kernels; :func:`use` forces a plan (tests on Warp's CPU device,
-benchmark sweeps); the environment variable ``SSPN_WARP_TILES`` (``auto``, the default, or
-``off``) switches the staged kernels off for a whole process.
+or None for the one-step kernels; :func:`use` forces a plan (tests, benchmark sweeps); the
+environment variable ``SSPN_WARP_TILES`` (``off``, the default, or ``on``) switches the staged
+kernels on for a whole process.
+
+Off by default because they measured slower than the one-step kernels at every scale of the
+SSPN schedule on an H100, forward and backward, whatever the plan (docs/benchmarks.md, "Staged
+tiles on the H100"): every per-thread write to a shared tile in Warp ends in a block barrier,
+and the one-step kernels' gathers hit L1 and L2 often enough. They stay as the tested starting
+point for a card or a Warp release where that changes, and each new configuration is a module
+to build (seconds on a GPU) where the one-step kernels need one per kernel size and padding.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ SHARED_BYTES = 48 * 1024
 #: Grids at most this many pixels (240x160, a quarter of 960x640 a side) run all their steps in
 #: one launch each where the tile fits: too small to fill the card, they are bound by launches.
 COARSE_PIXELS = 240 * 160
-MODES = ("auto", "off")
+MODES = ("off", "on")
 
 
 @dataclass(frozen=True)
@@ -57,8 +64,8 @@ _FORCED: list = [None]
 
 
 def mode() -> str:
-    """``SSPN_WARP_TILES``: ``auto`` (the default) or ``off``."""
-    value = os.environ.get("SSPN_WARP_TILES", "auto")
+    """``SSPN_WARP_TILES``: ``off`` (the default) or ``on``."""
+    value = os.environ.get("SSPN_WARP_TILES", "off")
     if value not in MODES:
         raise ValueError(f"SSPN_WARP_TILES must be one of {MODES}, got {value!r}")
     return value
@@ -68,18 +75,18 @@ def plan_for(height: int, width: int, reach: int, iterations: int, itemsize: int
     """The plan of a call on a (height, width) grid whose steps read `reach` = (k//2)*dilation
     pixels away, or None for the one-step kernels.
 
-    Forced plans (:func:`use`) win. Otherwise, on CUDA and unless ``SSPN_WARP_TILES=off``:
-    coarse grids (:data:`COARSE_PIXELS`) run all their steps in one launch on 16 x 16 tiles,
-    or as many steps as fit in :data:`SHARED_BYTES`; finer grids one step a launch on 32 x 32
-    tiles. Warp's CPU device keeps the one-step kernels unless a plan is forced (they are its
-    faster path and the tests' reference there).
+    Forced plans (:func:`use`) win. Otherwise, on CUDA with ``SSPN_WARP_TILES=on``: coarse
+    grids (:data:`COARSE_PIXELS`) run all their steps in one launch on 16 x 16 tiles, or as
+    many steps as fit in :data:`SHARED_BYTES`; finer grids one step a launch on 32 x 32 tiles.
+    Warp's CPU device keeps the one-step kernels unless a plan is forced (they are its faster
+    path and the tests' reference there).
     """
     forced = _FORCED[0]
     if callable(forced):
         return forced(height, width)
     if forced is not None:
         return None if forced == "off" else forced
-    if not is_cuda or mode() == "off":
+    if not is_cuda or mode() != "on":
         return None
     if height * width <= COARSE_PIXELS:
         steps = max(1, iterations)
