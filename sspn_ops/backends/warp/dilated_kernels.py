@@ -16,6 +16,7 @@ buffer of batch-major slots: slot s of batch b starts at ((s*B + b)*C)*H*W.
 # objects, and those of functions defined in kernels() refer to its local dtype.
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -73,6 +74,162 @@ HEAVY_KERNEL = wp.kernel(launch_bounds=(BLOCK, 2), **OPTIONS)  # <= 128: per-pix
 
 
 @functools.lru_cache(maxsize=None)
+def array_gathers(dtype) -> tuple:
+    """The ``gather`` and ``gather_q`` of :func:`pixel_funcs` for flat arrays: the value of a
+    plane starting at ``base`` at in-image row r, column c (the confidence's index times
+    ``mul``, 0 when it is absent and a 1-element stand-in is passed; gr0, gc0 unused)."""
+
+    @wp.func
+    def gather(S: wp.array(dtype=dtype), base: int, r: int, c: int, W: int, gr0: int, gc0: int) -> dtype:
+        return S[base + r * W + c]
+
+    @wp.func
+    def gather_q(conf: wp.array(dtype=dtype), base: int, mul: int, r: int, c: int, W: int, gr0: int, gc0: int) -> dtype:
+        return conf[(base + r * W + c) * mul]
+
+    return gather, gather_q
+
+
+@functools.lru_cache(maxsize=None)
+def pixel_funcs(dtype, k: int, zeros: int, gather, gather_q) -> tuple:
+    """``forward_value`` and ``backward_value``: the maths of one pixel of a forward step and of a
+    backward step, written once for every kernel that runs them. ``gather(S, base, r, c, W, gr0,
+    gc0)`` and ``gather_q(Q, base, mul, r, c, W, gr0, gc0)`` read the state (or incoming gradient)
+    and the confidence at an in-image row and column: from flat arrays (:func:`array_gathers`,
+    the one-step kernels here) or from a block's staged tile (dilated_tile_kernels.py, whose
+    tile position (0, 0) is image position (gr0, gc0)). The pixel's own (r, col) may lie
+    outside the image in a staged tile's halo, where the result is never used: every other
+    index is clamped into the image first."""
+    kk = k * k
+    NB = kk - 1
+    half = k // 2
+    centre = kk // 2
+
+    @wp.func
+    def forward_value(
+        S: Any,
+        s_base: int,
+        Q: Any,
+        q_base: int,
+        aff: wp.array(dtype=dtype),
+        a_base: int,
+        x0: wp.array(dtype=dtype),
+        xi: int,
+        r: int,
+        col: int,
+        H: int,
+        W: int,
+        d: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+        gr0: int,
+        gc0: int,
+    ) -> dtype:
+        # wc * y + sum_n w_n S(nb_n), w_n = a_n q(nb_n), before any blend; a_base = the
+        # affinity's index of this pixel in channel 0, xi = x0's.
+        P = H * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        wsum = zero
+        acc = zero
+        for n in range(NB):
+            p = window_pos(n, kk)
+            rr = r + (p // k - half) * d
+            cc = col + (p % k - half) * d
+            inside = rr >= 0 and rr < H and cc >= 0 and cc < W
+            cr = clampi(rr, H)
+            ccl = clampi(cc, W)
+            a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
+            q = gather_q(Q, q_base, has_conf, cr, ccl, W, gr0, gc0)
+            v = gather(S, s_base, cr, ccl, W, gr0, gc0)
+            if wp.static(zeros != 0):
+                v = wp.where(inside, v, zero)
+                # Outside with zero padding: no value; the weight stays unless the
+                # confidence (zero there) removes it.
+                q = wp.where(inside, q, zero)
+            w = wp.where(has_conf != 0, a * q, a)
+            wsum += w
+            acc += w * v
+        # Branches every thread takes alike: only the planes needed are read (a derived centre
+        # may come with no affinity channel at all, kernel_size 1).
+        wc = one - wsum
+        if derived == 0:
+            wc = aff[a_base + centre * P]
+        y = zero
+        if current != 0:
+            y = gather(S, s_base, r, col, W, gr0, gc0)
+        else:
+            y = x0[xi]
+        return wc * y + acc
+
+    @wp.func
+    def backward_value(
+        G: Any,
+        g_base: int,
+        aff: wp.array(dtype=dtype),
+        a_b: int,
+        sw: wp.array(dtype=dtype),
+        sw_b: int,
+        blend: int,
+        conf: wp.array(dtype=dtype),
+        wcp: wp.array(dtype=dtype),
+        bp: int,
+        rem: int,
+        r: int,
+        col: int,
+        H: int,
+        W: int,
+        d: int,
+        derived: int,
+        current: int,
+        has_conf: int,
+        gr0: int,
+        gc0: int,
+    ) -> dtype:
+        # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
+        # h = (1-sw) dL/dS_{t+1} when the step blends. a_b = b*K*P, bp = b*P, sw_b = bp*blend
+        # (no blend: sparse_weight may be a dummy), rem = this pixel's clamped index.
+        P = H * W
+        zero = dtype(0.0)
+        one = dtype(1.0)
+        total = zero
+        for n in range(NB):
+            p = window_pos(n, kk)
+            dy = (p // k - half) * d
+            dx = (p % k - half) * d
+            a_ch = n + (1 - derived) * (p - n)
+            if wp.static(zeros != 0):
+                # One source pixel per neighbour with zero padding.
+                ri = r - dy
+                ci = col - dx
+                inside = ri >= 0 and ri < H and ci >= 0 and ci < W
+                cr = clampi(ri, H)
+                cc = clampi(ci, W)
+                src = cr * W + cc
+                h = gather(G, g_base, cr, cc, W, gr0, gc0)
+                s = sw[(sw_b + src) * blend]
+                h = wp.where(blend != 0, (one - s) * h, h)
+                total += wp.where(inside, aff[a_b + a_ch * P + src] * h, zero)
+            else:
+                for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
+                    for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
+                        src = ri * W + ci
+                        h = gather(G, g_base, ri, ci, W, gr0, gc0)
+                        if blend != 0:
+                            h = (one - sw[sw_b + src]) * h
+                        total += aff[a_b + a_ch * P + src] * h
+        q = conf[(bp + rem) * has_conf]
+        v = wp.where(has_conf != 0, q * total, total)
+        h = gather(G, g_base, r, col, W, gr0, gc0)
+        s = sw[(sw_b + rem) * blend]
+        h = wp.where(blend != 0, (one - s) * h, h)
+        return wp.where(current != 0, v + wcp[bp + rem] * h, v)
+
+    return forward_value, backward_value
+
+
+@functools.lru_cache(maxsize=None)
 def kernels(dtype, k: int, zeros: int) -> dict:
     """The kernels for one float type, kernel size and padding, built once.
 
@@ -88,10 +245,8 @@ def kernels(dtype, k: int, zeros: int) -> dict:
 @functools.lru_cache(maxsize=None)
 def forward_kernels(dtype, k: int, zeros: int) -> dict:
     """A step of the forward (``forward_step``) and the blend before the first (``blend``)."""
-    kk = k * k
-    NB = kk - 1
-    half = k // 2
-    centre = kk // 2
+    gather, gather_q = array_gathers(dtype)
+    forward_value, _ = pixel_funcs(dtype, k, zeros, gather, gather_q)
 
     @KERNEL
     def blend(
@@ -141,43 +296,17 @@ def forward_kernels(dtype, k: int, zeros: int) -> dict:
         s_base = (s_slot * B + b) * C * P
         o_base = (o_slot * B + b) * C * P
         a_base = b * K * P + rem
-        q_base = b * P * has_conf  # absent confidence: a 1-element dummy, always index 0
-        zero = dtype(0.0)
         one = dtype(1.0)
-        wsw = zero
+        wsw = dtype(0.0)
         if do_blend != 0:
             wsw = sw[b * P + rem]
         for ch in range(C):
-            wsum = zero
-            acc = zero
-            sc = s_base + ch * P
-            for n in range(NB):
-                p = window_pos(n, kk)
-                rr = r + (p // k - half) * d
-                cc = col + (p % k - half) * d
-                inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-                nb = clampi(rr, H) * W + clampi(cc, W)
-                a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
-                q = conf[(q_base + nb) * has_conf]
-                v = S[sc + nb]
-                if wp.static(zeros != 0):
-                    v = wp.where(inside, v, zero)
-                    # Outside with zero padding: no value; the weight stays unless the
-                    # confidence (zero there) removes it.
-                    q = wp.where(inside, q, zero)
-                w = wp.where(has_conf != 0, a * q, a)
-                wsum += w
-                acc += w * v
-            wc = wp.where(derived != 0, one - wsum, aff[a_base + centre * P])
-            # A branch every thread takes alike, so that only one of the two planes is read.
-            y = zero
-            if current != 0:
-                y = S[sc + rem]
-            else:
-                y = x0[(b * C + ch) * P + rem]
-            v = wc * y + acc
+            xi = (b * C + ch) * P + rem
+            v = forward_value(
+                S, s_base + ch * P, conf, b * P, aff, a_base, x0, xi, r, col, H, W, d, derived, current, has_conf, 0, 0
+            )
             if do_blend != 0:
-                v = wsw * sparse[(b * C + ch) * P + rem] + (one - wsw) * v
+                v = wsw * sparse[xi] + (one - wsw) * v
             out[o_base + ch * P + rem] = v
 
     return {"blend": blend, "forward_step": forward_step}
@@ -195,6 +324,7 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
     centre = kk // 2
     vecN = wp.types.vector(length=NB, dtype=dtype)
     ivecN = wp.types.vector(length=NB, dtype=wp.int32)
+    _, backward_value = pixel_funcs(dtype, k, zeros, *array_gathers(dtype))
 
     @KERNEL
     def centre_weight(
@@ -249,47 +379,32 @@ def backward_kernels(dtype, k: int, zeros: int) -> dict:
         has_conf: int,
     ):
         b, rem, r, col = pixel_of(wp.tid(), H, W)
-        # dL/dS_t(j) = q(j) * sum_n sum_{i reads j via n} a_n(i) h(i) + [current] w_c(j) h(j),
-        # h = (1-sw) dL/dS_{t+1} when step t blends.
         P = H * W
         g_base = (gin_slot * B + b) * C * P
-        a_base = b * K * P
-        sw_base = b * P * do_blend  # no blend: sparse_weight may be a dummy
-        zero = dtype(0.0)
-        one = dtype(1.0)
         for ch in range(C):
-            gc = g_base + ch * P
-            total = zero
-            for n in range(NB):
-                p = window_pos(n, kk)
-                dy = (p // k - half) * d
-                dx = (p % k - half) * d
-                a_ch = n + (1 - derived) * (p - n)
-                if wp.static(zeros != 0):
-                    # One source pixel per neighbour with zero padding.
-                    ri = r - dy
-                    ci = col - dx
-                    inside = ri >= 0 and ri < H and ci >= 0 and ci < W
-                    src = clampi(ri, H) * W + clampi(ci, W)
-                    h = gin[gc + src]
-                    s = sw[(sw_base + src) * do_blend]
-                    h = wp.where(do_blend != 0, (one - s) * h, h)
-                    total += wp.where(inside, aff[a_base + a_ch * P + src] * h, zero)
-                else:
-                    for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
-                        for ci in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
-                            src = ri * W + ci
-                            h = gin[gc + src]
-                            if do_blend != 0:
-                                h = (one - sw[b * P + src]) * h
-                            total += aff[a_base + a_ch * P + src] * h
-            q = conf[(b * P + rem) * has_conf]
-            v = wp.where(has_conf != 0, q * total, total)
-            h = gin[gc + rem]
-            s = sw[(sw_base + rem) * do_blend]
-            h = wp.where(do_blend != 0, (one - s) * h, h)
-            v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
-            gout[(gout_slot * B + b) * C * P + ch * P + rem] = v
+            gout[(gout_slot * B + b) * C * P + ch * P + rem] = backward_value(
+                gin,
+                g_base + ch * P,
+                aff,
+                b * K * P,
+                sw,
+                b * P * do_blend,
+                do_blend,
+                conf,
+                wcp,
+                b * P,
+                rem,
+                r,
+                col,
+                H,
+                W,
+                d,
+                derived,
+                current,
+                has_conf,
+                0,
+                0,
+            )
 
     @HEAVY_KERNEL
     def accumulate(

@@ -1,8 +1,8 @@
 """Staged-tile Warp kernels of dilated propagation: several steps a launch from shared memory.
 
-The maths of dilated_kernels.py (``forward_step``, ``backward_step``), expression for
-expression, so that a result is bit-identical to a chain of those steps; what differs is where
-the gathered values come from. A block owns a TH x TW tile of outputs and stages the state (and
+The pixel maths of the one-step kernels (dilated_kernels.pixel_funcs, the same functions), so
+that a result is bit-identical to a chain of ``forward_step`` or ``backward_step`` launches;
+what differs is where the gathered values come from. A block owns a TH x TW tile of outputs and stages the state (and
 the confidence) of that tile plus a halo of R = N*(k//2)*d pixels in shared memory; it then runs up
 to N steps there, each step on a region (k//2)*d smaller on every side than the one before, so that the
 last step's region is the tile itself (docs/design.md, "Staged tiles"). A pixel's 8 gathered
@@ -24,7 +24,7 @@ import functools
 
 import warp as wp
 
-from .dilated_kernels import OPTIONS, clampi, sources_hi, sources_lo, window_pos
+from .dilated_kernels import OPTIONS, clampi, pixel_funcs
 
 BLOCK = 256
 # 64 registers as the one-step kernels: shared memory, not registers, bounds the blocks per
@@ -60,11 +60,7 @@ def region_position(i: int, lo_r: int, lo_c: int, cols: int):
 def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: int) -> dict:
     """``forward_steps`` and ``backward_steps`` for one configuration (see the module); `cuda`
     picks the positions in flight (:data:`IN_FLIGHT`)."""
-    kk = k * k
-    NB = kk - 1
-    half = k // 2
-    centre = kk // 2
-    reach = half * d  # how far a step reads: the halo shrinks by this much a step
+    reach = k // 2 * d  # how far a step reads: the halo shrinks by this much a step
     R = N * reach
     LH = TH + 2 * R
     LW = TW + 2 * R
@@ -73,6 +69,19 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
     vecL = wp.types.vector(length=UL, dtype=dtype)
     vecC = wp.types.vector(length=UC, dtype=dtype)
     ivecC = wp.types.vector(length=UC, dtype=wp.int32)
+
+    @wp.func
+    def gather(t: wp.tile(dtype=dtype, shape=(2, LH, LW)), slot: int, r: int, c: int, W: int, gr0: int, gc0: int):
+        return wp.tile_extract(t, slot, r - gr0, c - gc0)
+
+    @wp.func
+    def gather_q(
+        t: wp.tile(dtype=dtype, shape=(LH, LW)), base: int, mul: int, r: int, c: int, W: int, gr0: int, gc0: int
+    ):
+        return wp.tile_extract(t, r - gr0, c - gc0)
+
+    # The one-step kernels' pixel maths, reading the staged tiles.
+    forward_value, backward_value = pixel_funcs(dtype, k, zeros, gather, gather_q)
 
     @TILE_KERNEL
     def forward_steps(
@@ -110,7 +119,6 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
         nb = wp.block_dim()
         b, r0, c0 = tile_origin(blk, tiles_y, tiles_x, TH, TW)
         P = H * W
-        zero = dtype(0.0)
         one = dtype(1.0)
         tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
         qt = wp.tile_zeros(shape=(LH, LW), dtype=dtype, storage="shared")
@@ -158,32 +166,26 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                         col = gc0 + tc
                         ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
                         rem = clampi(r, H) * W + clampi(col, W)
-                        a_base = b * K * P + rem
-                        wsum = zero
-                        acc = zero
-                        for n in range(NB):
-                            p = window_pos(n, kk)
-                            rr = r + (p // k - half) * d
-                            cc = col + (p % k - half) * d
-                            inside = rr >= 0 and rr < H and cc >= 0 and cc < W
-                            lr = clampi(rr, H) - gr0
-                            lc = clampi(cc, W) - gc0
-                            a = aff[a_base + (n + (1 - derived) * (p - n)) * P]
-                            q = wp.tile_extract(qt, lr, lc)
-                            nv = wp.tile_extract(tile, src, lr, lc)
-                            if wp.static(zeros != 0):
-                                nv = wp.where(inside, nv, zero)
-                                q = wp.where(inside, q, zero)
-                            w = wp.where(has_conf != 0, a * q, a)
-                            wsum += w
-                            acc += w * nv
-                        wc = wp.where(derived != 0, one - wsum, aff[a_base + centre * P])
-                        y = zero
-                        if current != 0:
-                            y = wp.tile_extract(tile, src, tr, tc)
-                        else:
-                            y = x0[plane + rem]
-                        v = wc * y + acc
+                        v = forward_value(
+                            tile,
+                            src,
+                            qt,
+                            0,
+                            aff,
+                            b * K * P + rem,
+                            x0,
+                            plane + rem,
+                            r,
+                            col,
+                            H,
+                            W,
+                            d,
+                            derived,
+                            current,
+                            has_conf,
+                            gr0,
+                            gc0,
+                        )
                         if do_blend:
                             wsw = sw[b * P + rem]
                             v = wsw * sparse[plane + rem] + (one - wsw) * v
@@ -235,14 +237,11 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
         nb = wp.block_dim()
         b, r0, c0 = tile_origin(blk, tiles_y, tiles_x, TH, TW)
         P = H * W
-        zero = dtype(0.0)
-        one = dtype(1.0)
         tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
         gr0 = r0 - R
         gc0 = c0 - R
         load_groups = (L + nb * UL - 1) // (nb * UL)
         a_b = b * K * P
-        sw_b = b * P * has_sparse  # no sparse input: sparse_weight may be a dummy
         for ch in range(C):
             plane = (b * C + ch) * P
             g_base = gin_slot * B * C * P + plane
@@ -276,37 +275,29 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                         col = gc0 + tc
                         ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
                         rem = clampi(r, H) * W + clampi(col, W)
-                        total = zero
-                        for n in range(NB):
-                            p = window_pos(n, kk)
-                            dy = (p // k - half) * d
-                            dx = (p % k - half) * d
-                            a_ch = n + (1 - derived) * (p - n)
-                            if wp.static(zeros != 0):
-                                ri = r - dy
-                                cj = col - dx
-                                inside = ri >= 0 and ri < H and cj >= 0 and cj < W
-                                cr = clampi(ri, H)
-                                cc = clampi(cj, W)
-                                src_px = cr * W + cc
-                                h = wp.tile_extract(tile, src, cr - gr0, cc - gc0)
-                                sv = sw[(sw_b + src_px) * blend_i]
-                                h = wp.where(do_blend, (one - sv) * h, h)
-                                total += wp.where(inside, aff[a_b + a_ch * P + src_px] * h, zero)
-                            else:
-                                for ri in range(sources_lo(r, dy, H, zeros), sources_hi(r, dy, H, zeros) + 1):
-                                    for cj in range(sources_lo(col, dx, W, zeros), sources_hi(col, dx, W, zeros) + 1):
-                                        src_px = ri * W + cj
-                                        h = wp.tile_extract(tile, src, ri - gr0, cj - gc0)
-                                        if do_blend:
-                                            h = (one - sw[b * P + src_px]) * h
-                                        total += aff[a_b + a_ch * P + src_px] * h
-                        q = conf[(b * P + rem) * has_conf]
-                        v = wp.where(has_conf != 0, q * total, total)
-                        h = wp.tile_extract(tile, src, tr, tc)
-                        sv = sw[(sw_b + rem) * blend_i]
-                        h = wp.where(do_blend, (one - sv) * h, h)
-                        v = wp.where(current != 0, v + wcp[b * P + rem] * h, v)
+                        v = backward_value(
+                            tile,
+                            src,
+                            aff,
+                            a_b,
+                            sw,
+                            b * P * blend_i,
+                            blend_i,
+                            conf,
+                            wcp,
+                            b * P,
+                            rem,
+                            r,
+                            col,
+                            H,
+                            W,
+                            d,
+                            derived,
+                            current,
+                            has_conf,
+                            gr0,
+                            gc0,
+                        )
                         if ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW:
                             if t == 0:
                                 gx[plane + rem] = v

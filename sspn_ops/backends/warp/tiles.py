@@ -11,9 +11,10 @@ kernels on for a whole process.
 Off by default because they measured slower than the one-step kernels at every scale of the
 SSPN schedule on an H100, forward and backward, whatever the plan
 (docs/benchmarks.md, "Staged tiles on the H100"): every per-thread write to a shared tile in
-Warp ends in a block barrier, and the one-step kernels' gathers hit L1 and L2 often enough. They stay as the tested starting
-point for a card or a Warp release where that changes, and each new configuration is a module
-to build (seconds on a GPU) where the one-step kernels need one per kernel size and padding.
+Warp ends in a block barrier, and the one-step kernels' gathers hit L1 and L2 often enough.
+They stay as the tested starting point for a card or a Warp release where that changes; each
+new configuration is a module to build (seconds on a GPU), where the one-step kernels need
+one per kernel size and padding.
 """
 
 from __future__ import annotations
