@@ -36,6 +36,37 @@ def _flags(affinity: Tensor, kernel_size: int, center: str, confidence) -> tuple
     )
 
 
+def _step_params(x: Tensor, affinity: Tensor, confidence, sparse_weight, flags: tuple) -> dict:
+    """The parameters every step kernel of a call takes alike, one-step or staged, forward or
+    backward: the weights' inputs, the sizes and the flags."""
+    B, C, H, W = x.shape
+    derived, current, has_conf = flags
+    return dict(
+        aff=affinity,
+        conf=confidence,
+        sw=sparse_weight,
+        B=B,
+        C=C,
+        H=H,
+        W=W,
+        K=affinity.shape[1],
+        derived=derived,
+        current=current,
+        has_conf=has_conf,
+    )
+
+
+def _tile_launch(x: Tensor, name: str, plan, kernel_size: int, padding: str, dilation: int, **params):
+    """The recorded launch of staged-tile kernel `name` (dilated_tile_kernels.py) for `plan`
+    with `params` and the tile grid set."""
+    B, _, H, W = x.shape
+    config = (kernel_size, int(padding == "zeros"), plan.steps, dilation, plan.th, plan.tw, int(x.is_cuda))
+    blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
+    rec = context(x, TILE_KERNELS, config).recorded(name, blocks, tiled=True)
+    rec.set(tiles_y=tiles_y, tiles_x=tiles_x, **params)
+    return rec
+
+
 def _forward(
     x,
     affinity,
@@ -57,10 +88,10 @@ def _forward(
     check_int32(max(x.numel() * max(T, 1), affinity.numel()), x, T)  # before allocating
     out = empty_c(x)
     states = x.new_empty((T, *x.shape)) if save_states else None
-    zeros = int(padding == "zeros")
-    ctx = context(x, KERNELS, (kernel_size, zeros))
+    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall.start(ctx)
-    derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
+    flags = _flags(affinity, kernel_size, center, confidence)
+    derived, current, has_conf = flags
     has_sparse = sparse is not None
     before = has_sparse and inject == "before"
     dims = B * H * W
@@ -85,31 +116,22 @@ def _forward(
             return states, t_last + 1
         return (out, 0) if (len(launch_steps) - 1 - li) % 2 == 0 else (spare, 0)
 
-    def tile_launches(st) -> None:
-        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw, int(x.is_cuda)))
-        blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
-        rec = tctx.recorded("forward_steps", blocks, tiled=True)
-        rec.set(
+    def tile_launches(st, shared: dict) -> None:
+        rec = _tile_launch(
+            x,
+            "forward_steps",
+            plan,
+            kernel_size,
+            padding,
+            dilation,
             x0=x,
-            aff=affinity,
-            conf=confidence,
             sparse=sparse,
-            sw=sparse_weight,
             states=states,
-            B=B,
-            C=C,
-            H=H,
-            W=W,
-            K=K,
             T=T,
-            tiles_y=tiles_y,
-            tiles_x=tiles_x,
             save=int(save_states),
             has_sparse=int(has_sparse),
             inject_after=int(inject == "after"),
-            derived=derived,
-            current=current,
-            has_conf=has_conf,
+            **shared,
         )
         set_launch = rec.setter("S", "s_slot", "dst", "dst_slot", "t0", "steps")
         s_buf, s_slot = S, 0
@@ -127,26 +149,13 @@ def _forward(
             # the capture stream while capturing): inside the call's graph, not one more
             # host-side operation per eager call.
             states[0].copy_(x)
+        # Built here, not per call: a call whose launches replay as a graph never needs them.
+        shared = _step_params(x, affinity, confidence, sparse_weight, flags)
         if plan is not None:
-            tile_launches(st)
+            tile_launches(st, shared)
             return
         step = ctx.recorded("forward_step", dims)
-        step.set(
-            x0=x,
-            aff=affinity,
-            conf=confidence,
-            sparse=sparse,
-            sw=sparse_weight,
-            B=B,
-            C=C,
-            H=H,
-            W=W,
-            K=K,
-            d=dilation,
-            derived=derived,
-            current=current,
-            has_conf=has_conf,
-        )
+        step.set(x0=x, sparse=sparse, d=dilation, **shared)
         set_step = step.setter("S", "s_slot", "out", "o_slot", "do_blend")
         s_buf, s_slot = S, 0
         for t in range(T):
@@ -207,10 +216,10 @@ def _backward(
     gq = empty_like_or_none(confidence)
     # Without sparse_grads, two planes fewer at the backward's peak (1-element stand-ins instead).
     gs, gsw = (empty_like_or_none(t) if sparse_grads else None for t in (sparse, sparse_weight))
-    zeros = int(padding == "zeros")
-    ctx = context(x, KERNELS, (kernel_size, zeros))
+    ctx = context(x, KERNELS, (kernel_size, int(padding == "zeros")))
     first = FirstCall.start(ctx)
-    derived, current, has_conf = _flags(affinity, kernel_size, center, confidence)
+    flags = _flags(affinity, kernel_size, center, confidence)
+    derived, current, has_conf = flags
     has_sparse = int(sparse is not None)
     dims = B * H * W
     K = affinity.shape[1]
@@ -223,30 +232,21 @@ def _backward(
     wcp = x.new_empty((B, 1, H, W))
     geometry = dict(H=H, W=W, K=K, d=dilation, derived=derived)
 
-    def tile_steps(st) -> None:
-        tctx = context(x, TILE_KERNELS, (kernel_size, zeros, plan.steps, dilation, plan.th, plan.tw, int(x.is_cuda)))
-        blocks, tiles_y, tiles_x = plan.blocks(B, H, W)
-        rec = tctx.recorded("backward_steps", blocks, tiled=True)
-        rec.set(
+    def tile_steps(st, shared: dict) -> None:
+        rec = _tile_launch(
+            x,
+            "backward_steps",
+            plan,
+            kernel_size,
+            padding,
+            dilation,
             wcp=wcp,
-            aff=affinity,
-            conf=confidence,
-            sw=sparse_weight,
             hist=hist,
             gx=gx,
-            B=B,
-            C=C,
-            H=H,
-            W=W,
-            K=K,
             T=T,
-            tiles_y=tiles_y,
-            tiles_x=tiles_x,
             has_sparse=has_sparse,
             inject_after=int(inject == "after"),
-            derived=derived,
-            current=current,
-            has_conf=has_conf,
+            **shared,
         )
         set_launch = rec.setter("gin", "gin_slot", "t_hi", "steps")
         for t0, n in reversed(_launch_steps(plan, T)):
@@ -257,29 +257,16 @@ def _backward(
 
     def launches(st) -> None:
         ctx.launch("centre_weight", dims, st, aff=affinity, conf=confidence, wc_out=wcp, has_conf=has_conf, **geometry)
+        shared = _step_params(x, affinity, confidence, sparse_weight, flags)
         if plan is not None:
-            tile_steps(st)
+            tile_steps(st, shared)
         else:
-            step_launches(st)
+            step_launches(st, shared)
         accumulate(st)
 
-    def step_launches(st) -> None:
+    def step_launches(st, shared: dict) -> None:
         step = ctx.recorded("backward_step", dims)
-        step.set(
-            wcp=wcp,
-            aff=affinity,
-            conf=confidence,
-            sw=sparse_weight,
-            B=B,
-            C=C,
-            derived=derived,
-            current=current,
-            has_conf=has_conf,
-            H=H,
-            W=W,
-            K=K,
-            d=dilation,
-        )
+        step.set(wcp=wcp, d=dilation, **shared)
         set_step = step.setter("gin", "gin_slot", "gout", "gout_slot", "do_blend")
         for t in range(T - 1, -1, -1):
             gin, gin_slot = (grad_out, 0) if t == T - 1 else (hist, t)

@@ -21,6 +21,7 @@ block's positions strides by the block's width, so the same code runs serially.
 # No "from __future__ import annotations": Warp reads the annotations as objects.
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -76,12 +77,60 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
 
     @wp.func
     def gather_q(
-        t: wp.tile(dtype=dtype, shape=(LH, LW)), base: int, mul: int, r: int, c: int, W: int, gr0: int, gc0: int
+        t: wp.tile(dtype=dtype, shape=(1, LH, LW)), base: int, mul: int, r: int, c: int, W: int, gr0: int, gc0: int
     ):
-        return wp.tile_extract(t, r - gr0, c - gc0)
+        return wp.tile_extract(t, 0, r - gr0, c - gc0)
 
     # The one-step kernels' pixel maths, reading the staged tiles.
     forward_value, backward_value = pixel_funcs(dtype, k, zeros, gather, gather_q)
+
+    @wp.func
+    def stage(
+        t: Any, slot: int, src: wp.array(dtype=dtype), base: int, gr0: int, gc0: int, H: int, W: int, lane: int, nb: int
+    ):
+        """Loads the tile and its halo of the plane at `base` of `src` into slot `slot` of `t`
+        (clamped into the image), UL loads a thread in flight before their barriers."""
+        for g in range((L + nb * UL - 1) // (nb * UL)):
+            vals = vecL()
+            for u in range(UL):
+                tr, tc = region_position(wp.min(lane + (g * UL + u) * nb, L - 1), 0, 0, LW)
+                vals[u] = src[base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
+            for u in range(UL):
+                i = lane + (g * UL + u) * nb
+                tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
+                wp.tile_scatter_masked(t, slot, tr, tc, vals[u], i < L)
+
+    @wp.func
+    def step_region(s: int, steps: int):
+        """Step s of a launch of `steps` works this far in from each side of the staged tile:
+        (margin, columns, positions)."""
+        margin = R - (steps - 1 - s) * reach
+        cols = LW - 2 * margin
+        return margin, cols, (LH - 2 * margin) * cols
+
+    @wp.func
+    def position(i: int, n_pos: int, margin: int, cols: int, gr0: int, gc0: int, H: int, W: int):
+        """Position i of a step's region: tile row and column, image row and column, whether it
+        is a real in-image position, and its clamped index in a plane. Branch-free: a position
+        outside the image or past the region computes from clamped indices and is neither
+        stored nor staged."""
+        tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
+        r = gr0 + tr
+        col = gc0 + tc
+        ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
+        return tr, tc, r, col, ok, clampi(r, H) * W + clampi(col, W)
+
+    @wp.func
+    def owned(ok: bool, tr: int, tc: int) -> bool:
+        """Whether a position is this block's own output (not halo)."""
+        return ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW
+
+    @wp.func
+    def stage_group(
+        t: wp.tile(dtype=dtype, shape=(2, LH, LW)), slot: int, vals: vecC, trs: ivecC, tcs: ivecC, oks: ivecC
+    ):
+        for u in range(UC):
+            wp.tile_scatter_masked(t, slot, trs[u], tcs[u], vals[u], oks[u] != 0)
 
     @TILE_KERNEL
     def forward_steps(
@@ -121,35 +170,18 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
         P = H * W
         one = dtype(1.0)
         tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
-        qt = wp.tile_zeros(shape=(LH, LW), dtype=dtype, storage="shared")
+        qt = wp.tile_zeros(shape=(1, LH, LW), dtype=dtype, storage="shared")  # 3-D as the state's: one stage()
         gr0 = r0 - R  # image coordinates of tile position (0, 0)
         gc0 = c0 - R
-        load_groups = (L + nb * UL - 1) // (nb * UL)
         for ch in range(C):
             plane = (b * C + ch) * P
-            s_base = s_slot * B * C * P + plane
-            load_q = has_conf != 0 and ch == 0  # the confidence once, with the first channel
-            for g in range(load_groups):
-                sv = vecL()
-                qv = vecL()
-                for u in range(UL):
-                    tr, tc = region_position(wp.min(lane + (g * UL + u) * nb, L - 1), 0, 0, LW)
-                    px = clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)
-                    sv[u] = S[s_base + px]
-                    if load_q:
-                        qv[u] = conf[b * P + px]
-                for u in range(UL):
-                    i = lane + (g * UL + u) * nb
-                    tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
-                    wp.tile_scatter_masked(tile, 0, tr, tc, sv[u], i < L)
-                    if load_q:
-                        wp.tile_scatter_masked(qt, tr, tc, qv[u], i < L)
+            if has_conf != 0 and ch == 0:  # the confidence once, with the first channel
+                stage(qt, 0, conf, b * P, gr0, gc0, H, W, lane, nb)
+            stage(tile, 0, S, s_slot * B * C * P + plane, gr0, gc0, H, W, lane, nb)
             for s in range(steps):
                 t = t0 + s
                 src = s % 2
-                margin = R - (steps - 1 - s) * reach  # the step's region: this far in from each side
-                cols = LW - 2 * margin
-                n_pos = (LH - 2 * margin) * cols
+                margin, cols, n_pos = step_region(s, steps)
                 do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 last = s + 1 == steps
                 for g in range((n_pos + nb * UC - 1) // (nb * UC)):
@@ -158,14 +190,9 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                     tcs = ivecC()
                     oks = ivecC()
                     for u in range(UC):
-                        # Branch-free: positions outside the image or past the region compute
-                        # from clamped indices and are neither stored nor staged.
-                        i = lane + (g * UC + u) * nb
-                        tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
-                        r = gr0 + tr
-                        col = gc0 + tc
-                        ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
-                        rem = clampi(r, H) * W + clampi(col, W)
+                        tr, tc, r, col, ok, rem = position(
+                            lane + (g * UC + u) * nb, n_pos, margin, cols, gr0, gc0, H, W
+                        )
                         v = forward_value(
                             tile,
                             src,
@@ -189,7 +216,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                         if do_blend:
                             wsw = sw[b * P + rem]
                             v = wsw * sparse[plane + rem] + (one - wsw) * v
-                        if ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW:  # this block's own
+                        if owned(ok, tr, tc):
                             if last:
                                 dst[dst_slot * B * C * P + plane + rem] = v
                             elif save != 0:
@@ -201,8 +228,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                     # Uniform across the block, so no lane skips a barrier the others take; the
                     # last step of the last channel stages nothing (nothing reads it).
                     if not last or ch + 1 < C:
-                        for u in range(UC):
-                            wp.tile_scatter_masked(tile, 1 - src, trs[u], tcs[u], vals[u], oks[u] != 0)
+                        stage_group(tile, 1 - src, vals, trs, tcs, oks)
 
     @TILE_KERNEL
     def backward_steps(
@@ -240,26 +266,14 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
         tile = wp.tile_zeros(shape=(2, LH, LW), dtype=dtype, storage="shared")
         gr0 = r0 - R
         gc0 = c0 - R
-        load_groups = (L + nb * UL - 1) // (nb * UL)
         a_b = b * K * P
         for ch in range(C):
             plane = (b * C + ch) * P
-            g_base = gin_slot * B * C * P + plane
-            for g in range(load_groups):
-                gv = vecL()
-                for u in range(UL):
-                    tr, tc = region_position(wp.min(lane + (g * UL + u) * nb, L - 1), 0, 0, LW)
-                    gv[u] = gin[g_base + clampi(gr0 + tr, H) * W + clampi(gc0 + tc, W)]
-                for u in range(UL):
-                    i = lane + (g * UL + u) * nb
-                    tr, tc = region_position(wp.min(i, L - 1), 0, 0, LW)
-                    wp.tile_scatter_masked(tile, 0, tr, tc, gv[u], i < L)
+            stage(tile, 0, gin, gin_slot * B * C * P + plane, gr0, gc0, H, W, lane, nb)
             for s in range(steps):
                 t = t_hi - s
                 src = s % 2
-                margin = R - (steps - 1 - s) * reach
-                cols = LW - 2 * margin
-                n_pos = (LH - 2 * margin) * cols
+                margin, cols, n_pos = step_region(s, steps)
                 do_blend = has_sparse != 0 and (inject_after != 0 or t + 1 < T)
                 blend_i = wp.where(do_blend, 1, 0)
                 last = s + 1 == steps
@@ -269,12 +283,9 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                     tcs = ivecC()
                     oks = ivecC()
                     for u in range(UC):
-                        i = lane + (g * UC + u) * nb
-                        tr, tc = region_position(wp.min(i, n_pos - 1), margin, margin, cols)
-                        r = gr0 + tr
-                        col = gc0 + tc
-                        ok = i < n_pos and r >= 0 and r < H and col >= 0 and col < W
-                        rem = clampi(r, H) * W + clampi(col, W)
+                        tr, tc, r, col, ok, rem = position(
+                            lane + (g * UC + u) * nb, n_pos, margin, cols, gr0, gc0, H, W
+                        )
                         v = backward_value(
                             tile,
                             src,
@@ -298,7 +309,7 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                             gr0,
                             gc0,
                         )
-                        if ok and tr >= R and tr < R + TH and tc >= R and tc < R + TW:
+                        if owned(ok, tr, tc):
                             if t == 0:
                                 gx[plane + rem] = v
                             else:
@@ -308,7 +319,6 @@ def kernels(dtype, k: int, zeros: int, N: int, d: int, TH: int, TW: int, cuda: i
                         tcs[u] = tc
                         oks[u] = wp.where(ok, 1, 0)
                     if not last or ch + 1 < C:
-                        for u in range(UC):
-                            wp.tile_scatter_masked(tile, 1 - src, trs[u], tcs[u], vals[u], oks[u] != 0)
+                        stage_group(tile, 1 - src, vals, trs, tcs, oks)
 
     return {"forward_steps": forward_steps, "backward_steps": backward_steps}
