@@ -96,7 +96,9 @@ def _forward(
     before = has_sparse and inject == "before"
     dims = B * H * W
     plan = tiles.plan_for(H, W, kernel_size // 2 * dilation, T, x.element_size(), x.is_cuda)
-    launch_steps = _launch_steps(plan, T)
+    # Launches of the call: one a step, or plan.steps steps each (the list only when staged:
+    # it costs a one-step call 8 tuples).
+    n_launches = T if plan is None else -(-T // plan.steps)
     # The state buffer: saved states are one (T*B,C,H,W) buffer indexed by step.
     if save_states:
         S = states
@@ -104,7 +106,7 @@ def _forward(
         S = empty_c(x)
     else:
         S = x
-    spare = empty_c(x) if not save_states and len(launch_steps) > 1 else None
+    spare = empty_c(x) if not save_states and n_launches > 1 else None
     K = affinity.shape[1]
 
     def dst_of(li: int, t_last: int) -> tuple:
@@ -114,7 +116,7 @@ def _forward(
             return out, 0
         if save_states:
             return states, t_last + 1
-        return (out, 0) if (len(launch_steps) - 1 - li) % 2 == 0 else (spare, 0)
+        return (out, 0) if (n_launches - 1 - li) % 2 == 0 else (spare, 0)
 
     def tile_launches(st, shared: dict) -> None:
         rec = _tile_launch(
@@ -135,7 +137,7 @@ def _forward(
         )
         set_launch = rec.setter("S", "s_slot", "dst", "dst_slot", "t0", "steps")
         s_buf, s_slot = S, 0
-        for li, (t0, n) in enumerate(launch_steps):
+        for li, (t0, n) in enumerate(_launch_steps(plan, T)):
             dst, slot = dst_of(li, t0 + n - 1)
             set_launch(s_buf, s_slot, dst, slot, t0, n)
             rec.launch(st)
