@@ -2,13 +2,15 @@
 
 The pixel maths of the one-step kernels (dilated_kernels.pixel_funcs, the same functions), so
 that a result is bit-identical to a chain of ``forward_step`` or ``backward_step`` launches;
-what differs is where the gathered values come from. A block owns a TH x TW tile of outputs and stages the state (and
-the confidence) of that tile plus a halo of R = N*(k//2)*d pixels in shared memory; it then runs up
-to N steps there, each step on a region (k//2)*d smaller on every side than the one before, so that the
-last step's region is the tile itself (docs/design.md, "Staged tiles"). A pixel's 8 gathered
-neighbour values are shared-memory reads, not L2 sectors of their own; with N > 1 a coarse
-scale's steps are one launch instead of N. The price: the halo's pixels are loaded and, for
-N > 1, computed by every block that needs them.
+what differs is where the gathered values come from. A block owns a TH x TW tile of outputs and
+stages the state (and the confidence) of that tile plus a halo of R = N*(k//2)*d pixels in
+shared memory; it then runs up to N steps there, each on a region (k//2)*d smaller on every
+side than the one before, so that the last step's region is the tile itself (docs/design.md,
+"Staged tiles"). A pixel's 8 gathered neighbour values are shared-memory reads, not L2 sectors
+of their own; with N > 1 a coarse scale's steps are one launch instead of N. The price: the
+halo's pixels are loaded and, for N > 1, computed by every block that needs them, and every
+write to a shared tile ends in a block barrier. Measured slower than the one-step kernels on an
+H100, so off by default (tiles.py).
 
 Positions of the staged region outside the image are never read: a neighbour's coordinates are
 clamped to the image first (replicate padding) or masked (zero padding), exactly as in the
