@@ -4,7 +4,7 @@ streams, half precision. Skipped without a CUDA device (CI); run on the GPU mach
 import numpy as np
 import pytest
 import torch
-from propagate_cases import FUSED_CASES, OPTION_CASES, Case, call, fast_backends, make_inputs, tensors
+from propagate_cases import EDGE_CASES, FUSED_CASES, OPTION_CASES, Case, call, fast_backends, make_inputs, tensors
 
 from sspn_ops import dilated_propagate, reference
 
@@ -12,8 +12,12 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA d
 GPU_BACKENDS = fast_backends("cuda") if torch.cuda.is_available() else []
 
 
+# kernel_size 1: an affinity with no channel at all, which no kernel may read.
+_K1 = [c for c in EDGE_CASES if c.kernel_size == 1]
+
+
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
-@pytest.mark.parametrize("case", OPTION_CASES[::3] + FUSED_CASES, ids=lambda c: c.id)
+@pytest.mark.parametrize("case", OPTION_CASES[::3] + FUSED_CASES + _K1, ids=lambda c: c.id)
 def test_matches_reference_on_cuda(backend, case):
     inputs = make_inputs(case, device="cuda", requires_grad=True)
     ref = call(reference.dilated_propagate, inputs, case)
