@@ -64,12 +64,14 @@ def graph_ms(fn, device) -> float:
     return statistics.median(cuda_event_times(captured(many, device), repeat=20))
 
 
-def measure(prop, backward: bool = False) -> list[dict]:
+def measure(prop, backward: bool = False, levels=LEVELS) -> list[dict]:
+    """One row per (H, W, dilation) of `levels`: forward µs a step, its bandwidth, and with
+    `backward` the backward's µs a step."""
     import torch
 
     device = torch.device("cuda")
     rows = []
-    for H, W, d in LEVELS:
+    for H, W, d in levels:
         inputs = level_inputs(H, W, device)
 
         def run(x, aff, conf, sparse, sw):

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from step_levels import LEVELS, PLANES, REPS, STEPS, graph_ms, level_inputs  # noqa: E402
+from step_levels import LEVELS, REPS, STEPS, measure  # noqa: E402
 
 # (steps a launch, tile rows, tile columns) per scale, keyed by (H, W).
 CANDIDATES = {
@@ -33,32 +33,12 @@ CANDIDATES = {
 
 
 def time_level(H: int, W: int, d: int, plan) -> dict:
-    import torch
-
+    """step_levels.measure's row for one scale, every call under `plan`."""
     from sspn_ops import dilated_propagate
     from sspn_ops.backends.warp import tiles
 
-    device = torch.device("cuda")
-    inputs = level_inputs(H, W, device)
-    leaves = [t.detach().requires_grad_() for t in inputs]
-
-    def run(x, aff, conf, sparse, sw):
-        return dilated_propagate(
-            x, aff, kernel_size=3, dilation=d, iterations=STEPS, confidence=conf, sparse=sparse, sparse_weight=sw
-        )
-
-    def forward():
-        with torch.no_grad():
-            run(*inputs)
-
-    def both():
-        out = run(*leaves)
-        torch.autograd.grad(out, leaves, torch.ones_like(out))
-
     with tiles.use(plan):
-        fwd = graph_ms(forward, device) * 1000 / (REPS * STEPS)
-        bwd = graph_ms(both, device) * 1000 / (REPS * STEPS) - fwd
-    return {"us_per_step": fwd, "GBps": PLANES * H * W * 4 / (fwd * 1e3), "backward_us_per_step": bwd}
+        return measure(lambda *a, **k: dilated_propagate(*a, backend="warp", **k), True, [(H, W, d)])[0]
 
 
 def sspn_rows(policy, name: str, repeat: int) -> list[str]:
